@@ -1,0 +1,45 @@
+"""fem-adapt: optimal conforming anisotropic all-quad refinement for adaptive FE.
+
+Pipeline, one pure function per stage::
+
+    problem = formulate(mesh, split=S, c=1.0)       # fem_adapt.formulation
+    solution = solve(problem, "auto")               # fem_adapt.solve
+    refined = apply_refinement(mesh, solution)      # fem_adapt.templates
+    report = validate_refinement(refined, ...)      # fem_adapt.validate
+"""
+
+from .errors import (
+    FemAdaptError,
+    InfeasibleRefinementError,
+    InvalidMeshError,
+    InvalidProblemError,
+    MeshReadError,
+    SolverError,
+)
+from .formulation import RefinementProblem, evaluate, formulate, region_costs
+from .naive import naive_solution
+from .solution import RefinementSolution
+from .solve import solve
+from .topology import QuadTopology, check_quad_mesh, quad_topology
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "FemAdaptError",
+    "InfeasibleRefinementError",
+    "InvalidMeshError",
+    "InvalidProblemError",
+    "MeshReadError",
+    "SolverError",
+    "RefinementProblem",
+    "RefinementSolution",
+    "QuadTopology",
+    "check_quad_mesh",
+    "evaluate",
+    "formulate",
+    "naive_solution",
+    "quad_topology",
+    "region_costs",
+    "solve",
+    "__version__",
+]

@@ -1,0 +1,69 @@
+"""Typed errors raised by fem-adapt.
+
+Every error names its culprit (which cell, which edge, expected vs got) so that a
+user can find the problem in the input without reading a traceback.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+__all__ = [
+    "FemAdaptError",
+    "InvalidMeshError",
+    "InvalidProblemError",
+    "InfeasibleRefinementError",
+    "MeshReadError",
+    "SolverError",
+]
+
+
+def _preview(values: Sequence[int] | np.ndarray, limit: int = 8) -> str:
+    values = [int(v) for v in np.asarray(values).ravel()]
+    head = ", ".join(str(v) for v in values[:limit])
+    more = f", ... ({len(values)} in all)" if len(values) > limit else ""
+    return f"[{head}{more}]"
+
+
+class FemAdaptError(Exception):
+    """Base class of every error fem-adapt raises on purpose."""
+
+
+class InvalidMeshError(FemAdaptError, ValueError):
+    """The mesh is not a valid 2D all-quad, manifold, positively oriented mesh."""
+
+
+class InvalidProblemError(FemAdaptError, ValueError):
+    """The refinement problem is malformed (edge ids out of range, wrong cost shape, ...)."""
+
+
+class MeshReadError(FemAdaptError, OSError):
+    """A mesh file could not be read or holds cells fem-adapt cannot refine."""
+
+
+class SolverError(FemAdaptError, RuntimeError):
+    """A solver failed for a reason other than infeasibility (time limit, missing library)."""
+
+
+class InfeasibleRefinementError(FemAdaptError):
+    """No refinement satisfies the constraints.
+
+    Attributes
+    ----------
+    faces : numpy.ndarray
+        Faces whose constraints cannot be met together.
+    edges : numpy.ndarray
+        Mandatory or forbidden edges involved.
+    """
+
+    def __init__(self, message: str, faces=(), edges=()):
+        self.faces = np.asarray(faces, dtype=np.int64)
+        self.edges = np.asarray(edges, dtype=np.int64)
+        details = []
+        if self.faces.size:
+            details.append(f"faces {_preview(self.faces)}")
+        if self.edges.size:
+            details.append(f"edges {_preview(self.edges)}")
+        super().__init__(message + (" (" + "; ".join(details) + ")" if details else ""))

@@ -1,0 +1,307 @@
+"""Refinement problems: the binary programs of Lyon, Bommes and Kobbelt (2020).
+
+A :class:`RefinementProblem` holds everything a solver needs: the mesh topology,
+mandatory edges (the set S), forbidden edges, the penalty of each
+y-configuration and the faces where none may go. :func:`formulate` checks the
+input in one place; solvers trust it.
+
+Cost convention
+---------------
+Halfedge ``k`` of face ``f`` runs from ``t[k, f]`` to ``t[k+1, f]``. Its indicator
+(the paper's ``t_h``, Eq. 4) is one when ``s_k + s_{k+1} - s_{k+2} - s_{k+3} > 0``;
+in the simple scheme that means local edges ``k`` and ``k+1`` are split and the
+other two are not: a y-configuration at corner ``k+1``. ``y_costs[k, f]`` is its
+penalty. The convention does not depend on the cells' orientation.
+
+Schemes
+-------
+``"simple"``: 2-refinement, paper Problem 6 (even number of splits per face).
+``"three"``: 3-refinement, paper Problem 14 (any split pattern; one or three
+split sides set two indicators and so cost twice).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from .errors import InfeasibleRefinementError, InvalidProblemError, _preview
+from .topology import QuadTopology, quad_topology
+
+__all__ = [
+    "RefinementProblem",
+    "formulate",
+    "region_costs",
+    "as_topology",
+    "indicators",
+    "evaluate",
+    "Scheme",
+]
+
+Scheme = Literal["simple", "three"]
+
+
+def as_topology(mesh) -> QuadTopology:
+    """Topology of a ``MeshQuad1``, a ``(p, t)`` pair or a :class:`QuadTopology`."""
+    if isinstance(mesh, QuadTopology):
+        return mesh
+    if isinstance(mesh, tuple) and len(mesh) == 2:
+        return quad_topology(*mesh)
+    p = getattr(mesh, "p", None)
+    t = getattr(mesh, "t", None)
+    if p is None or t is None:
+        raise InvalidProblemError(
+            f"expected a MeshQuad1, a (p, t) pair or a QuadTopology, got {type(mesh).__name__}"
+        )
+    return quad_topology(p, t)
+
+
+@dataclass(frozen=True, eq=False)
+class RefinementProblem:
+    """One refinement problem.
+
+    Attributes
+    ----------
+    topology : QuadTopology
+    mandatory : (E,) bool array
+        Edges that must be split (the set S).
+    forbidden : (E,) bool array
+        Edges that must not be split (``s_e = 0``).
+    y_costs : (4, M) float array
+        Penalty of each halfedge indicator (see the module docstring).
+    allow_y : (M,) bool array
+        Faces where an indicator may be one (Eq. 12 of the paper when False).
+    scheme : {"simple", "three"}
+    """
+
+    topology: QuadTopology
+    mandatory: np.ndarray
+    forbidden: np.ndarray
+    y_costs: np.ndarray
+    allow_y: np.ndarray
+    scheme: Scheme = "simple"
+
+    @property
+    def per_face(self) -> bool:
+        """True when each face charges the same for every rotation of its y."""
+        return bool(np.all(self.y_costs == self.y_costs[:1]))
+
+    @property
+    def face_costs(self) -> np.ndarray:
+        """(M,) penalty per face; only meaningful when :attr:`per_face`."""
+        return self.y_costs[0]
+
+
+def region_costs(
+    mesh,
+    inside: float,
+    outside: float,
+    *,
+    mask: np.ndarray | None = None,
+    where: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+) -> np.ndarray:
+    """Per-face penalties: ``inside`` on a region of faces, ``outside`` elsewhere.
+
+    Parameters
+    ----------
+    mesh : MeshQuad1, (p, t) or QuadTopology
+    inside, outside : float
+    mask : (M,) bool array, optional
+        The region as a face mask.
+    where : callable, optional
+        ``where(x, y) -> bool array`` evaluated on face centres.
+
+    Returns
+    -------
+    (M,) float array
+    """
+    topo = as_topology(mesh)
+    if (mask is None) == (where is None):
+        raise InvalidProblemError("region_costs needs exactly one of mask= or where=")
+    if mask is None:
+        centre = topo.p[:, topo.t].mean(axis=1)
+        mask = np.asarray(where(centre[0], centre[1]))
+        mask = np.broadcast_to(mask, (topo.n_faces,))
+    mask = np.asarray(mask)
+    if mask.shape != (topo.n_faces,):
+        raise InvalidProblemError(
+            f"region mask must have shape ({topo.n_faces},), got {mask.shape}"
+        )
+    return np.where(mask.astype(bool), float(inside), float(outside))
+
+
+def _edge_mask(topo: QuadTopology, value, name: str) -> np.ndarray:
+    n = topo.n_edges
+    if value is None:
+        return np.zeros(n, dtype=bool)
+    arr = np.asarray(value)
+    if arr.dtype == bool:
+        if arr.shape != (n,):
+            raise InvalidProblemError(
+                f"{name} as a mask must have shape ({n},) (one per edge), got {arr.shape}"
+            )
+        return arr.copy()
+    if arr.size == 0:
+        return np.zeros(n, dtype=bool)
+    if not np.issubdtype(arr.dtype, np.integer):
+        raise InvalidProblemError(
+            f"{name} must be edge indices (integers) or a bool mask, got dtype {arr.dtype}"
+        )
+    arr = arr.ravel()
+    bad = (arr < 0) | (arr >= n)
+    if bad.any():
+        raise InvalidProblemError(
+            f"{name}: edge ids {_preview(arr[bad])} out of range, expected 0..{n - 1}"
+        )
+    mask = np.zeros(n, dtype=bool)
+    mask[arr] = True
+    return mask
+
+
+def _y_costs(topo: QuadTopology, c) -> np.ndarray:
+    m = topo.n_faces
+    arr = np.asarray(c, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full((4, m), float(arr))
+    elif arr.shape == (m,):
+        arr = np.broadcast_to(arr, (4, m)).copy()
+    elif arr.shape == (4, m):
+        arr = arr.copy()
+    else:
+        raise InvalidProblemError(
+            f"c must be a scalar, a per-face array ({m},) or a per-halfedge array (4, {m}), "
+            f"got shape {arr.shape}"
+        )
+    bad = ~np.isfinite(arr) | (arr < 0)
+    if bad.any():
+        faces = np.flatnonzero(bad.any(axis=0))
+        raise InvalidProblemError(
+            f"c must be finite and >= 0 (use no_y= to forbid y-configurations), got "
+            f"{arr[:, faces[0]].tolist()} at face {faces[0]} (faces {_preview(faces)})"
+        )
+    return arr
+
+
+def formulate(
+    mesh,
+    split,
+    *,
+    c: float | np.ndarray = 1.0,
+    forbid=None,
+    no_y: np.ndarray | None = None,
+    scheme: Scheme = "simple",
+) -> RefinementProblem:
+    """Check the input once and build a :class:`RefinementProblem`.
+
+    Parameters
+    ----------
+    mesh : MeshQuad1, (p, t) or QuadTopology
+    split : edge indices or (E,) bool mask
+        The mandatory set S; must not be empty.
+    c : float, (M,) or (4, M) array
+        Penalty per y-configuration: constant, per face, or per halfedge.
+    forbid : edge indices or (E,) bool mask, optional
+        Edges that must not be split.
+    no_y : (M,) bool mask or face indices, optional
+        Faces where no y-configuration may go.
+    scheme : {"simple", "three"}
+
+    Raises
+    ------
+    InvalidProblemError
+        Malformed input (shapes, ranges, empty S, negative costs, unknown scheme).
+    InfeasibleRefinementError
+        An edge both mandatory and forbidden.
+    """
+    topo = as_topology(mesh)
+    if scheme not in ("simple", "three"):
+        raise InvalidProblemError(f"scheme must be 'simple' or 'three', got {scheme!r}")
+    mandatory = _edge_mask(topo, split, "split")
+    if not mandatory.any():
+        raise InvalidProblemError("the mandatory set S is empty: nothing to refine")
+    forbidden = _edge_mask(topo, forbid, "forbid")
+    clash = mandatory & forbidden
+    if clash.any():
+        edges = np.flatnonzero(clash)
+        raise InfeasibleRefinementError(
+            "edges are both mandatory and forbidden", faces=topo.edge_faces[0, edges], edges=edges
+        )
+    m = topo.n_faces
+    if no_y is None:
+        allow_y = np.ones(m, dtype=bool)
+    else:
+        arr = np.asarray(no_y)
+        if arr.dtype == bool:
+            if arr.shape != (m,):
+                raise InvalidProblemError(f"no_y mask must have shape ({m},), got {arr.shape}")
+            allow_y = ~arr
+        else:
+            arr = arr.astype(np.int64).ravel()
+            bad = (arr < 0) | (arr >= m)
+            if bad.any():
+                raise InvalidProblemError(
+                    f"no_y: face ids {_preview(arr[bad])} out of range, expected 0..{m - 1}"
+                )
+            allow_y = np.ones(m, dtype=bool)
+            allow_y[arr] = False
+    problem = RefinementProblem(
+        topology=topo,
+        mandatory=mandatory,
+        forbidden=forbidden,
+        y_costs=_y_costs(topo, c),
+        allow_y=allow_y,
+        scheme=scheme,
+    )
+    for a in (problem.mandatory, problem.forbidden, problem.y_costs, problem.allow_y):
+        a.setflags(write=False)
+    return problem
+
+
+def indicators(topo: QuadTopology, split: np.ndarray) -> np.ndarray:
+    """The paper's halfedge indicators ``t_h`` for a split mask, (4, M) bool."""
+    s = split[topo.face_edges].astype(np.int8)  # (4, M)
+    val = s + np.roll(s, -1, axis=0) - np.roll(s, -2, axis=0) - np.roll(s, -3, axis=0)
+    return val > 0
+
+
+def evaluate(problem: RefinementProblem, split: np.ndarray) -> tuple[float, np.ndarray]:
+    """Objective and y-configurations of a split mask, checking feasibility.
+
+    Returns
+    -------
+    objective : float
+        ``#splits + sum of y_costs over set indicators``.
+    y : (K, 2) int array
+        Columns: face, corner ``k + 1`` of the set indicator ``k``; for a
+        y-configuration that is the corner between its two split edges.
+
+    Raises
+    ------
+    InvalidProblemError
+        If ``split`` violates a constraint (a solver bug, never user input).
+    """
+    topo = problem.topology
+    split = np.asarray(split, dtype=bool)
+    if (problem.mandatory & ~split).any():
+        raise InvalidProblemError(
+            f"mandatory edges {_preview(np.flatnonzero(problem.mandatory & ~split))} not split"
+        )
+    if (problem.forbidden & split).any():
+        raise InvalidProblemError(
+            f"forbidden edges {_preview(np.flatnonzero(problem.forbidden & split))} split"
+        )
+    if problem.scheme == "simple":
+        odd = split[topo.face_edges].sum(axis=0) % 2 == 1
+        if odd.any():
+            raise InvalidProblemError(f"faces {_preview(np.flatnonzero(odd))} have odd splits")
+    ind = indicators(topo, split)
+    bad = ind.any(axis=0) & ~problem.allow_y
+    if bad.any():
+        raise InvalidProblemError(f"faces {_preview(np.flatnonzero(bad))} forbid y but have one")
+    k, f = np.nonzero(ind)
+    objective = float(split.sum()) + float(problem.y_costs[k, f].sum())
+    order = np.lexsort((k, f))
+    return objective, np.stack([f[order], (k[order] + 1) % 4], axis=1)

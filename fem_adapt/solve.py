@@ -1,0 +1,52 @@
+"""One entry point for every refinement solver."""
+
+from __future__ import annotations
+
+import logging
+from typing import Literal
+
+from .errors import InvalidProblemError
+from .formulation import RefinementProblem
+from .milp import solve_milp
+from .naive import naive_solution
+from .solution import RefinementSolution
+from .tjoin import solve_tjoin
+
+__all__ = ["solve", "METHODS"]
+
+log = logging.getLogger(__name__)
+
+Method = Literal["auto", "tjoin", "milp", "naive"]
+METHODS = ("auto", "tjoin", "milp", "naive")
+
+
+def solve(
+    problem: RefinementProblem,
+    method: Method = "auto",
+    *,
+    time_limit: float = 60.0,
+    backend: str = "fusion-blossom",
+) -> RefinementSolution:
+    """Solve a refinement problem.
+
+    Parameters
+    ----------
+    problem : RefinementProblem
+    method : {"auto", "tjoin", "milp", "naive"}
+        ``auto`` takes the exact T-join when the costs are per face, and the MIP
+        (exact, slower) for per-halfedge costs.
+    time_limit : float
+        For ``milp``.
+    backend : str
+        Matching library for ``tjoin``.
+    """
+    if method not in METHODS:
+        raise InvalidProblemError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "auto":
+        method = "tjoin" if problem.per_face else "milp"
+        log.debug("auto solver picked %s", method)
+    if method == "tjoin":
+        return solve_tjoin(problem, backend=backend)
+    if method == "milp":
+        return solve_milp(problem, time_limit=time_limit)
+    return naive_solution(problem)

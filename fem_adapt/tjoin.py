@@ -1,0 +1,285 @@
+"""Exact solver: minimum T-join on the strip graph.
+
+The T-join is solved as a minimum-weight perfect matching with a free boundary
+(fusion-blossom's virtual vertices, or PyMatching's boundary).
+
+Localisation
+------------
+The strip graph of a large mesh is mostly irrelevant: only the part near the
+odd nodes T can matter. We solve a *relaxation* on a ball ``B_r`` around T in
+which everything outside the ball is contracted into one extra free node
+``Omega``. Contracting non-T nodes and dropping their parity can only lower the
+optimum, so the relaxation's value is a lower bound; if its optimal T-join uses
+no edge to ``Omega`` it is a T-join of the full graph with that value, hence
+optimal. Otherwise the radius doubles. No assumption about the ball's shape is
+needed for exactness, so the radius is a pure performance choice.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from fractions import Fraction
+from math import lcm
+
+import numpy as np
+from scipy.sparse import coo_matrix, csc_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+
+from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError
+from .formulation import RefinementProblem
+from .solution import RefinementSolution, make_solution
+from .stripgraph import StripGraph, strip_graph
+
+__all__ = ["solve_tjoin", "BACKENDS"]
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("fusion-blossom", "pymatching")
+
+# fusion-blossom stores weights as 32-bit integers; keep every sum well inside.
+_WEIGHT_BUDGET = 2**29
+
+
+def _integer_scale(weights: np.ndarray, total: float) -> tuple[int, bool]:
+    """A factor q making ``q * weights`` integers, and whether that is exact.
+
+    Costs that are simple fractions (0.5, 0.1, 2/3) are represented exactly;
+    otherwise they are rounded to the finest grid the weight budget allows and
+    the result is flagged as not proven optimal.
+    """
+    values = np.unique(weights)
+    cap = max(1, int(_WEIGHT_BUDGET // max(total, 1.0)))
+    if values.size <= 256:
+        q = 1
+        exact = True
+        for v in values.tolist():
+            frac = Fraction(v).limit_denominator(1000)
+            if abs(float(frac) - v) > 1e-12 * max(1.0, abs(v)):
+                exact = False
+                break
+            q = lcm(q, frac.denominator)
+        if exact and q <= cap:
+            return q, True
+    q = 1 << max(0, min(20, cap.bit_length() - 1))
+    return q, bool(np.all(np.abs(np.round(weights * q) - weights * q) < 1e-9))
+
+
+def _dedupe(a: np.ndarray, b: np.ndarray, w: np.ndarray, n: int) -> np.ndarray:
+    """Indices keeping one cheapest edge among parallel ones."""
+    lo = np.minimum(a, b)
+    hi = np.maximum(a, b)
+    key = lo * n + hi
+    order = np.lexsort((w, key))
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = key[order[1:]] != key[order[:-1]]
+    return order[first]
+
+
+def _infeasible(problem: RefinementProblem, faces: np.ndarray) -> InfeasibleRefinementError:
+    topo = problem.topology
+    faces = np.unique(faces)
+    fe = topo.face_edges[:, faces].ravel()
+    constrained = np.unique(fe[problem.mandatory[fe] | problem.forbidden[fe]])
+    return InfeasibleRefinementError(
+        "no conforming refinement exists: these faces need an odd number of further splits "
+        "but every way out is forbidden (forbidden edges or no-y faces)",
+        faces=faces,
+        edges=constrained,
+    )
+
+
+class _Subgraph:
+    """A ball of the strip graph with free nodes ``boundary`` and ``omega``."""
+
+    def __init__(self, g: StripGraph, inside: np.ndarray):
+        self.nodes = np.flatnonzero(inside)
+        n = self.nodes.size
+        local = np.full(g.n_nodes, -1, dtype=np.int64)
+        local[self.nodes] = np.arange(n)
+        self.boundary, self.omega = n, n + 1
+        v_is_b = g.v == g.boundary_node
+        u_in = inside[g.u]
+        v_in = inside[g.v] & ~v_is_b
+        lu = local[g.u]
+        lv = np.where(v_is_b, self.boundary, local[g.v])
+        regular = u_in & (v_in | v_is_b)
+        rim_u = u_in & ~v_in & ~v_is_b
+        rim_v = v_in & ~u_in
+        a = np.concatenate([lu[regular], lu[rim_u], lv[rim_v]])
+        b = np.concatenate(
+            [lv[regular], np.full(rim_u.sum(), self.omega), np.full(rim_v.sum(), self.omega)]
+        )
+        idx = np.concatenate([np.flatnonzero(regular), np.flatnonzero(rim_u), np.flatnonzero(rim_v)])
+        keep = _dedupe(a, b, g.weight[idx], n + 2)
+        self.a, self.b, self.edge = a[keep], b[keep], idx[keep]
+        self.weight = g.weight[self.edge]
+        self.n = n
+
+    def infeasible_faces(self, odd_local: np.ndarray) -> np.ndarray:
+        """Faces of components with odd |T| and no free node (cannot be matched)."""
+        n = self.n
+        inner = (self.a < n) & (self.b < n)
+        graph = coo_matrix(
+            (np.ones(inner.sum(), dtype=np.int8), (self.a[inner], self.b[inner])), shape=(n, n)
+        )
+        n_comp, comp = connected_components(graph, directed=False)
+        free = np.zeros(n_comp, dtype=bool)
+        touching = self.a[~inner]
+        free[comp[touching]] = True
+        t_count = np.bincount(comp[odd_local], minlength=n_comp)
+        bad = (t_count % 2 == 1) & ~free
+        if not bad.any():
+            return np.empty(0, dtype=np.int64)
+        nodes = odd_local[bad[comp[odd_local]]]
+        return self.nodes[nodes] // 2
+
+
+def _match_fusion(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np.ndarray, float]:
+    import fusion_blossom as fb
+
+    w = (2 * q * sub.weight).round().astype(np.int64)
+    edges = list(zip(sub.a.tolist(), sub.b.tolist(), w.tolist(), strict=True))
+    init = fb.SolverInitializer(sub.n + 2, edges, [sub.boundary, sub.omega])
+    solver = fb.SolverSerial(init)
+    solver.solve(fb.SyndromePattern(odd_local.tolist()))
+    used = np.asarray(solver.subgraph(), dtype=np.int64)
+    dual = solver.sum_dual_variables() / (2 * q)
+    return used, float(dual)
+
+
+def _match_pymatching(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np.ndarray, float]:
+    try:
+        import pymatching
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise SolverError("backend 'pymatching' needs PyMatching: pip install PyMatching") from exc
+    n = sub.n
+    k = sub.a.size
+    # Columns are edges; a column with one row is an edge to PyMatching's boundary.
+    to_free = sub.b >= n
+    rows = np.concatenate([sub.a, sub.b[~to_free]])
+    cols = np.concatenate([np.arange(k), np.flatnonzero(~to_free)])
+    h = csc_matrix((np.ones(rows.size, dtype=np.uint8), (rows, cols)), shape=(n, k))
+    weights = np.maximum((q * sub.weight).round(), 0).astype(np.float64)
+    matching = pymatching.Matching(h, weights=weights)
+    syndrome = np.zeros(n, dtype=np.uint8)
+    syndrome[odd_local] = 1
+    correction = matching.decode(syndrome)
+    used = np.flatnonzero(correction)
+    return used, float(weights[used].sum() / q)
+
+
+def solve_tjoin(
+    problem: RefinementProblem,
+    *,
+    backend: str = "fusion-blossom",
+    localize: bool = True,
+    radius: float | None = None,
+) -> RefinementSolution:
+    """Solve a per-face-cost problem exactly as a minimum T-join.
+
+    Parameters
+    ----------
+    problem : RefinementProblem
+        Its costs must be per face (:attr:`RefinementProblem.per_face`).
+    backend : {"fusion-blossom", "pymatching"}
+        The matching library.
+    localize : bool
+        Solve on balls around T with the exactness certificate of the module
+        docstring (default); False solves on the whole graph.
+    radius : float, optional
+        First ball radius; by default ``2 + 2 * max(c)``.
+
+    Returns
+    -------
+    RefinementSolution
+        ``optimal`` is True unless costs had to be rounded to integers.
+
+    Raises
+    ------
+    InfeasibleRefinementError
+        Naming the faces whose parity cannot be repaired.
+    """
+    if backend not in BACKENDS:
+        raise InvalidProblemError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if not problem.per_face:
+        raise InvalidProblemError(
+            "the strip-graph T-join needs per-face costs; per-halfedge costs need solver 'milp' "
+            "(or 'auto')"
+        )
+    start = time.perf_counter()
+    g = strip_graph(problem)
+    odd = np.flatnonzero(g.odd)
+    info: dict = {"backend": backend, "graph_nodes": g.n_nodes, "graph_edges": int(g.u.size)}
+    if odd.size == 0:
+        info.update(rounds=0, subgraph_nodes=0, odd_nodes=0)
+        return make_solution(
+            problem,
+            problem.mandatory,
+            solver="tjoin",
+            seconds=time.perf_counter() - start,
+            optimal=True,
+            info=info,
+        )
+    q, exact = _integer_scale(g.weight, float(g.weight.sum()))
+    match = _match_fusion if backend == "fusion-blossom" else _match_pymatching
+    if localize:
+        not_b = g.v != g.boundary_node
+        graph = coo_matrix(
+            (np.maximum(g.weight[not_b], 1e-9), (g.u[not_b], g.v[not_b])),
+            shape=(g.n_nodes, g.n_nodes),
+        ).tocsr()
+        r = radius if radius is not None else 2.0 + 2.0 * float(g.weight.max(initial=1.0))
+    rounds = 0
+    while True:
+        rounds += 1
+        if localize:
+            dist = dijkstra(graph, directed=False, indices=odd, limit=r, min_only=True)
+            inside = np.isfinite(dist)
+            inside[g.boundary_node] = False
+        else:
+            inside = np.ones(g.n_nodes, dtype=bool)
+            inside[g.boundary_node] = False
+        sub = _Subgraph(g, inside)
+        local = np.full(g.n_nodes, -1, dtype=np.int64)
+        local[sub.nodes] = np.arange(sub.n)
+        odd_local = local[odd]
+        bad_faces = sub.infeasible_faces(odd_local)
+        if bad_faces.size:
+            raise _infeasible(problem, bad_faces)
+        used, dual = match(sub, odd_local, q)
+        escaped = bool(np.any(sub.b[used] == sub.omega))
+        log.debug(
+            "tjoin round %d: radius %s, %d of %d nodes, %d odd, omega used: %s",
+            rounds, r if localize else "inf", sub.n, g.n_nodes - 1, odd.size, escaped,
+        )
+        if not escaped:
+            break
+        if not localize:  # pragma: no cover - the full graph has no omega edges
+            raise SolverError("internal error: omega used on the full graph")
+        r *= 2.0
+    labels = g.label[sub.edge[used]]
+    split = problem.mandatory.copy()
+    split[labels[labels >= 0]] = True
+    info.update(
+        rounds=rounds,
+        subgraph_nodes=int(sub.n),
+        odd_nodes=int(odd.size),
+        scale=q,
+        exact_costs=exact,
+    )
+    solution = make_solution(
+        problem,
+        split,
+        solver="tjoin",
+        seconds=time.perf_counter() - start,
+        optimal=exact,
+        bound=float(problem.mandatory.sum()) + dual if exact else None,
+        info=info,
+    )
+    if exact and abs(solution.objective - solution.bound) > 1e-6 * max(1.0, solution.objective):
+        raise SolverError(
+            f"internal error: T-join objective {solution.objective} differs from its dual "
+            f"bound {solution.bound}"
+        )
+    return solution

@@ -1,0 +1,294 @@
+"""Quad mesh topology: edges, face-edge incidence, opposite faces, strips.
+
+Arrays follow scikit-fem's layout: points ``p`` (2, N), cells ``t`` (4, M).
+Local edge ``k`` of face ``f`` joins ``t[k, f]`` and ``t[(k + 1) % 4, f]``, exactly
+as scikit-fem numbers the facets of a quadrilateral, and the edge list equals
+``MeshQuad1.facets`` (sorted vertex pairs in lexicographic order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from .errors import InvalidMeshError, _preview
+
+__all__ = ["QuadTopology", "quad_topology", "check_quad_mesh", "corner_cross_products"]
+
+
+def _frozen(*arrays: np.ndarray) -> None:
+    for a in arrays:
+        a.setflags(write=False)
+
+
+def corner_cross_products(p: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Cross product of the two edges leaving each corner, shape (4, M).
+
+    For a bilinear quad the Jacobian determinant at corner ``k`` equals this value,
+    and since the determinant is affine in each reference coordinate, all four
+    positive means the map is orientation preserving on the whole cell.
+    """
+    x = p[:, t]  # (2, 4, M)
+    nxt = np.roll(x, -1, axis=1) - x
+    prv = np.roll(x, 1, axis=1) - x
+    return nxt[0] * prv[1] - nxt[1] * prv[0]
+
+
+def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False) -> None:
+    """Check arrays describe a 2D quad mesh fem-adapt can refine.
+
+    Parameters
+    ----------
+    p : (2, N) float array
+    t : (4, M) int array
+    allow_unused : bool
+        Accept points that no cell uses.
+
+    Raises
+    ------
+    InvalidMeshError
+        Naming the first offending cells or points: wrong shapes, indices out of
+        range, repeated vertices in a cell, unused or duplicate points, cells with
+        mixed-sign corner Jacobians (non-convex or self-intersecting), or cells
+        whose orientation disagrees with the rest of the mesh.
+    """
+    p = np.asarray(p)
+    t = np.asarray(t)
+    if p.ndim != 2 or p.shape[0] != 2:
+        raise InvalidMeshError(f"points must have shape (2, N), got {p.shape}")
+    if t.ndim != 2 or t.shape[0] != 4:
+        raise InvalidMeshError(f"cells must have shape (4, M) (quads), got {t.shape}")
+    if t.shape[1] == 0:
+        raise InvalidMeshError("the mesh has no cells")
+    if not np.issubdtype(t.dtype, np.integer):
+        raise InvalidMeshError(f"cell indices must be integers, got dtype {t.dtype}")
+    if not np.all(np.isfinite(p)):
+        bad = np.flatnonzero(~np.all(np.isfinite(p), axis=0))
+        raise InvalidMeshError(f"points {_preview(bad)} have non-finite coordinates")
+    n = p.shape[1]
+    out = (t < 0) | (t >= n)
+    if out.any():
+        cells = np.flatnonzero(out.any(axis=0))
+        raise InvalidMeshError(
+            f"cells {_preview(cells)} reference points outside 0..{n - 1} "
+            f"(e.g. cell {cells[0]} has {t[:, cells[0]].tolist()})"
+        )
+    ts = np.sort(t, axis=0)
+    repeated = np.any(ts[1:] == ts[:-1], axis=0)
+    if repeated.any():
+        cells = np.flatnonzero(repeated)
+        raise InvalidMeshError(
+            f"cells {_preview(cells)} repeat a vertex (cell {cells[0]}: {t[:, cells[0]].tolist()})"
+        )
+    used = np.zeros(n, dtype=bool)
+    used[t.ravel()] = True
+    if not allow_unused and not used.all():
+        raise InvalidMeshError(f"points {_preview(np.flatnonzero(~used))} are used by no cell")
+    # Duplicate points: two distinct indices with identical coordinates.
+    order = np.lexsort((p[1], p[0]))
+    same = np.all(p[:, order[1:]] == p[:, order[:-1]], axis=0)
+    if same.any():
+        i = np.flatnonzero(same)[0]
+        a, b = sorted((int(order[i]), int(order[i + 1])))
+        raise InvalidMeshError(
+            f"points {a} and {b} are duplicates at ({p[0, a]:.6g}, {p[1, a]:.6g})"
+            f" ({int(same.sum())} duplicate pairs in all)"
+        )
+    cross = corner_cross_products(p, t)
+    positive = cross > 0
+    negative = cross < 0
+    mixed = ~(positive.all(axis=0) | negative.all(axis=0))
+    if mixed.any():
+        cells = np.flatnonzero(mixed)
+        raise InvalidMeshError(
+            f"cells {_preview(cells)} are inverted, non-convex or degenerate: corner Jacobians "
+            f"of cell {cells[0]} are {np.round(cross[:, cells[0]], 12).tolist()}, expected "
+            "four of one sign"
+        )
+    ccw = positive[0]
+    if ccw.any() and not ccw.all():
+        minority = ccw if ccw.sum() < (~ccw).sum() else ~ccw
+        cells = np.flatnonzero(minority)
+        raise InvalidMeshError(
+            f"cells {_preview(cells)} are inverted: their orientation is "
+            f"{'counter-clockwise' if ccw[cells[0]] else 'clockwise'}, "
+            "opposite to the rest of the mesh"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class QuadTopology:
+    """Edges, incidences and strips of a quad mesh.
+
+    Attributes
+    ----------
+    p : (2, N) float array
+        Vertex coordinates.
+    t : (4, M) int array
+        Cells; either orientation, the same for all cells.
+    edges : (2, E) int array
+        Edge vertex pairs, sorted; equal to ``MeshQuad1.facets``.
+    face_edges : (4, M) int array
+        ``face_edges[k, f]`` is the edge joining ``t[k, f]`` and ``t[k+1, f]``.
+    edge_faces : (2, E) int array
+        The faces on either side of each edge; ``-1`` in row 1 for boundary edges.
+    edge_local : (2, E) int array
+        The local index of the edge in each of ``edge_faces``; ``-1`` where none.
+    boundary : (E,) bool array
+        Boundary edges.
+    orientation : int
+        +1 when cells are counter-clockwise, -1 when clockwise.
+    strips : (E,) int array
+        Strip (chord) id of each edge: edges joined through opposite sides of faces.
+    n_strips : int
+    """
+
+    p: np.ndarray
+    t: np.ndarray
+    edges: np.ndarray
+    face_edges: np.ndarray
+    edge_faces: np.ndarray
+    edge_local: np.ndarray
+    boundary: np.ndarray
+    orientation: int
+    strips: np.ndarray
+    n_strips: int
+
+    @property
+    def n_faces(self) -> int:
+        return self.t.shape[1]
+
+    @property
+    def n_edges(self) -> int:
+        return self.edges.shape[1]
+
+    @property
+    def n_vertices(self) -> int:
+        return self.p.shape[1]
+
+    def neighbour(self, local: int | np.ndarray | None = None) -> np.ndarray:
+        """Face across each local edge, shape (4, M) (or (M,) for one ``local``); -1 on boundary."""
+        f = np.arange(self.n_faces)
+        e = self.face_edges
+        other = np.where(self.edge_faces[0, e] == f, self.edge_faces[1, e], self.edge_faces[0, e])
+        return other if local is None else other[local]
+
+    def edge_ids(self, pairs: np.ndarray) -> np.ndarray:
+        """Edge index of each vertex pair, shape (K,).
+
+        Parameters
+        ----------
+        pairs : (K, 2) int array of vertex indices, in either order.
+
+        Raises
+        ------
+        InvalidMeshError
+            Naming the pairs that are not edges of the mesh.
+        """
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        n = self.n_vertices
+        bad = (pairs < 0) | (pairs >= n)
+        if bad.any():
+            rows = np.flatnonzero(bad.any(axis=1))
+            raise InvalidMeshError(
+                f"edge lines {_preview(rows + 1)} name vertices outside 0..{n - 1} "
+                f"(line {rows[0] + 1}: {pairs[rows[0]].tolist()})"
+            )
+        a = np.minimum(pairs[:, 0], pairs[:, 1])
+        b = np.maximum(pairs[:, 0], pairs[:, 1])
+        keys = a * n + b
+        all_keys = self.edges[0].astype(np.int64) * n + self.edges[1]
+        idx = np.searchsorted(all_keys, keys)
+        idx = np.minimum(idx, len(all_keys) - 1)
+        missing = all_keys[idx] != keys
+        if missing.any():
+            rows = np.flatnonzero(missing)
+            raise InvalidMeshError(
+                f"edge lines {_preview(rows + 1)} are not edges of the mesh "
+                f"(line {rows[0] + 1}: vertices {pairs[rows[0]].tolist()})"
+            )
+        return idx
+
+
+def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTopology:
+    """Build the topology of a quad mesh.
+
+    Parameters
+    ----------
+    p : (2, N) float array
+    t : (4, M) int array
+    check : bool
+        Run :func:`check_quad_mesh` first (shapes, ranges, orientation).
+
+    Raises
+    ------
+    InvalidMeshError
+        For invalid arrays, or an edge shared by more than two cells.
+    """
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    t = np.ascontiguousarray(t, dtype=np.int64)
+    if check:
+        check_quad_mesh(p, t)
+    n, m = p.shape[1], t.shape[1]
+    a = t
+    b = np.roll(t, -1, axis=0)
+    lo = np.minimum(a, b)
+    hi = np.maximum(a, b)
+    keys = (lo * n + hi).ravel()  # halfedge (k, f) at k * m + f
+    uniq, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    if counts.max(initial=0) > 2:
+        bad = np.flatnonzero(counts > 2)
+        k0 = int(uniq[bad[0]])
+        faces = np.flatnonzero((keys == k0).reshape(4, m).any(axis=0))
+        raise InvalidMeshError(
+            f"edges are non-manifold: edge ({k0 // n}, {k0 % n}) is shared by "
+            f"{counts[bad[0]]} cells {faces.tolist()}, expected at most 2 "
+            f"({len(bad)} such edges in all)"
+        )
+    n_edges = len(uniq)
+    edges = np.vstack([uniq // n, uniq % n])
+    face_edges = inverse.reshape(4, m)
+    order = np.argsort(inverse, kind="stable")
+    first = np.zeros(n_edges, dtype=np.int64)
+    first[1:] = np.cumsum(counts)[:-1]
+    h_first = order[first]
+    h_second = np.where(counts == 2, order[np.minimum(first + 1, len(order) - 1)], -1)
+    edge_faces = np.vstack([h_first % m, np.where(h_second >= 0, h_second % m, -1)])
+    edge_local = np.vstack([h_first // m, np.where(h_second >= 0, h_second // m, -1)])
+    boundary = counts == 1
+    # Two cells sharing an edge must traverse it in opposite directions.
+    interior = np.flatnonzero(~boundary)
+    f0, f1 = edge_faces[:, interior]
+    k0, k1 = edge_local[:, interior]
+    same_dir = t[k0, f0] == t[k1, f1]
+    if same_dir.any():
+        e = interior[np.flatnonzero(same_dir)[0]]
+        raise InvalidMeshError(
+            f"cells {edge_faces[0, e]} and {edge_faces[1, e]} traverse their shared edge "
+            f"({edges[0, e]}, {edges[1, e]}) in the same direction: orientation is not "
+            "consistent (one of them is inverted)"
+        )
+    cross = corner_cross_products(p, t[:, :1])
+    orientation = 1 if cross[0, 0] > 0 else -1
+    links = np.concatenate([face_edges[[0, 2]], face_edges[[1, 3]]], axis=1)
+    graph = coo_matrix(
+        (np.ones(links.shape[1], dtype=np.int8), (links[0], links[1])), shape=(n_edges, n_edges)
+    )
+    n_strips, strips = connected_components(graph, directed=False)
+    arrays = (p, t, edges, face_edges, edge_faces, edge_local, boundary, strips)
+    _frozen(*arrays)
+    return QuadTopology(
+        p=p,
+        t=t,
+        edges=edges,
+        face_edges=face_edges,
+        edge_faces=edge_faces,
+        edge_local=edge_local,
+        boundary=boundary,
+        orientation=orientation,
+        strips=strips,
+        n_strips=int(n_strips),
+    )
