@@ -1,0 +1,299 @@
+"""Exact solvers cross-checked against each other and against brute force."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fem_adapt import (
+    InfeasibleRefinementError,
+    InvalidProblemError,
+    evaluate,
+    formulate,
+    naive_solution,
+    quad_topology,
+    region_costs,
+    solve,
+)
+from fem_adapt.meshes import annulus, gmsh_quad_mesh, grid, jittered_grid
+from fem_adapt.tjoin import solve_tjoin
+
+DATA = Path(__file__).parent / "data"
+
+_GMSH_CACHE: dict = {}
+
+
+def _gmsh(seed: int):
+    key = seed % 6
+    if key not in _GMSH_CACHE:
+        shape = ("disk", "square", "lshape")[key % 3]
+        _GMSH_CACHE[key] = gmsh_quad_mesh(0.45 if shape != "square" else 0.3, shape=shape, seed=key)
+    return _GMSH_CACHE[key]
+
+
+def _star():
+    m = meshio.read(DATA / "star.vtk")
+    return m.points[:, :2].T.copy(), m.cells_dict["quad"].T.copy()
+
+
+@st.composite
+def instances(draw, max_faces: int = 40):
+    """A small random mesh with a random mandatory set and random costs."""
+    kind = draw(st.sampled_from(["grid", "jittered", "gmsh", "star", "annulus"]))
+    if kind == "grid":
+        nx, ny = draw(st.integers(1, 7)), draw(st.integers(1, 6))
+        m = grid(nx, ny)
+        p, t = m.p, m.t
+    elif kind == "jittered":
+        nx, ny = draw(st.integers(2, 6)), draw(st.integers(2, 6))
+        m = jittered_grid(nx, ny, seed=draw(st.integers(0, 100)))
+        p, t = m.p, m.t
+    elif kind == "gmsh":
+        m = _gmsh(draw(st.integers(0, 5)))
+        p, t = m.p, m.t
+    elif kind == "star":
+        p, t = _star()
+    else:
+        m, _ = annulus(draw(st.integers(3, 8)), draw(st.integers(1, 4)))
+        p, t = m.p, m.t
+    topo = quad_topology(p, t)
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    density = draw(st.sampled_from([0.03, 0.1, 0.25]))
+    mandatory = rng.random(topo.n_edges) < density
+    if not mandatory.any():
+        mandatory[rng.integers(topo.n_edges)] = True
+    cost_kind = draw(st.sampled_from(["const", "face"]))
+    if cost_kind == "const":
+        c = draw(st.sampled_from([0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 7.0, 100.0]))
+    else:
+        c = rng.choice([0.0, 0.5, 1.0, 2.0, 5.0, 20.0], size=topo.n_faces)
+    forbid = (rng.random(topo.n_edges) < draw(st.sampled_from([0.0, 0.0, 0.05]))) & ~mandatory
+    no_y = rng.random(topo.n_faces) < draw(st.sampled_from([0.0, 0.0, 0.1]))
+    return topo, mandatory, c, forbid, no_y
+
+
+def _solve_or_infeasible(problem, method, **kw):
+    try:
+        return solve(problem, method, **kw)
+    except InfeasibleRefinementError:
+        return None
+
+
+def _cross_check(topo, mandatory, c, forbid, no_y, scheme):
+    problem = formulate(topo, mandatory, c=c, forbid=forbid, no_y=no_y, scheme=scheme)
+    fast = _solve_or_infeasible(problem, "tjoin")
+    ref = _solve_or_infeasible(problem, "milp", time_limit=30)
+    assert (fast is None) == (ref is None), "one solver says infeasible, the other does not"
+    if fast is None:
+        return None
+    assert ref.optimal
+    assert fast.optimal
+    assert fast.objective == pytest.approx(ref.objective, abs=1e-6)
+    assert fast.bound == pytest.approx(fast.objective, abs=1e-6)
+    # The reported objective is recomputed from the mask.
+    assert evaluate(problem, fast.split)[0] == pytest.approx(fast.objective)
+    if not forbid.any():
+        naive = naive_solution(problem)
+        assert naive.objective >= fast.objective - 1e-9
+    return problem, fast
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+@given(instances())
+def test_tjoin_equals_milp_simple(instance):
+    _cross_check(*instance, scheme="simple")
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+@given(instances())
+def test_tjoin_equals_milp_three(instance):
+    _cross_check(*instance, scheme="three")
+
+
+def _brute_force(problem) -> float | None:
+    """Enumerate every split set of the free edges (at most 2^16)."""
+    topo = problem.topology
+    free = np.flatnonzero(~problem.mandatory & ~problem.forbidden)
+    assert free.size <= 16
+    codes = np.arange(2 ** free.size)
+    bits = (codes[:, None] >> np.arange(free.size)) & 1
+    split = np.broadcast_to(problem.mandatory, (codes.size, topo.n_edges)).copy()
+    split[:, free] = bits.astype(bool)
+    s = split[:, topo.face_edges].astype(int)  # (K, 4, M)
+    val = s + np.roll(s, -1, axis=1) - np.roll(s, -2, axis=1) - np.roll(s, -3, axis=1)
+    ind = val > 0
+    ok = ~(ind.any(axis=1) & ~problem.allow_y).any(axis=1)
+    if problem.scheme == "simple":
+        ok &= (s.sum(axis=1) % 2 == 0).all(axis=1)
+    cost = split.sum(axis=1) + (ind * problem.y_costs[None]).sum(axis=(1, 2))
+    return float(cost[ok].min()) if ok.any() else None
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@given(
+    nx=st.integers(1, 3),
+    ny=st.integers(1, 2),
+    seed=st.integers(0, 10**6),
+    scheme=st.sampled_from(["simple", "three"]),
+    halfedge=st.booleans(),
+)
+def test_solvers_equal_brute_force(nx, ny, seed, scheme, halfedge):
+    m = grid(nx, ny)
+    topo = quad_topology(m.p, m.t)
+    rng = np.random.default_rng(seed)
+    mandatory = rng.random(topo.n_edges) < 0.25
+    mandatory[rng.integers(topo.n_edges)] = True
+    shape = (4, topo.n_faces) if halfedge else (topo.n_faces,)
+    c = rng.choice([0.0, 0.5, 1.0, 2.0, 3.0], size=shape)
+    problem = formulate(topo, mandatory, c=c, scheme=scheme)
+    best = _brute_force(problem)
+    for method in ("auto", "milp") + (() if halfedge else ("tjoin",)):
+        got = _solve_or_infeasible(problem, method)
+        if best is None:
+            assert got is None
+        else:
+            assert got.objective == pytest.approx(best), method
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    n=st.integers(8, 30),
+    c=st.sampled_from([0.0, 1.0, 3.0, 10.0, 40.0]),
+    seed=st.integers(0, 10**6),
+    scheme=st.sampled_from(["simple", "three"]),
+)
+def test_localized_tjoin_equals_full_graph(n, c, seed, scheme):
+    """The ball relaxation with its certificate equals the whole-graph optimum."""
+    m = jittered_grid(n, n, seed=seed)
+    topo = quad_topology(m.p, m.t)
+    rng = np.random.default_rng(seed)
+    mid = topo.p[:, topo.edges].mean(axis=1)
+    centre = rng.uniform(0.2, 0.8, size=2)
+    mandatory = np.abs(np.hypot(mid[0] - centre[0], mid[1] - centre[1]) - 0.15) < 0.5 / n
+    mandatory |= rng.random(topo.n_edges) < 0.002
+    if not mandatory.any():
+        mandatory[0] = True
+    problem = formulate(topo, mandatory, c=c, scheme=scheme)
+    full = solve_tjoin(problem, localize=False)
+    small_ball = solve_tjoin(problem, radius=1.0)
+    other = solve_tjoin(problem, backend="pymatching", localize=False)
+    assert small_ball.objective == pytest.approx(full.objective)
+    assert other.objective == pytest.approx(full.objective)
+    assert small_ball.info["subgraph_nodes"] <= full.info["subgraph_nodes"]
+
+
+def test_cylinder_row_of_table_1():
+    """Paper Table 1, "Cylinder (15)": 19 x 16 quads, one loop mandatory, c = 1."""
+    mesh, inner = annulus(19, 16)
+    topo = quad_topology(mesh.p, mesh.t)
+    problem = formulate(topo, topo.edge_ids(inner), c=1.0)
+    sol = solve(problem)
+    splits_per_face = sol.split[topo.face_edges].sum(axis=0)
+    faces_out = int(topo.n_faces + (splits_per_face == 2).sum() + 3 * (splits_per_face == 4).sum()
+                    + sol.n_y)
+    assert (faces_out, sol.n_y) == (356, 18)
+    assert sol.solver == "tjoin" and sol.optimal
+
+
+def test_design_note_cylinder_objective():
+    """Design note: 19 x 10 cylinder, left loop mandatory, c = 1: 56 = 38 splits + 18 y."""
+    mesh, inner = annulus(19, 10)
+    topo = quad_topology(mesh.p, mesh.t)
+    sol = solve(formulate(topo, topo.edge_ids(inner), c=1.0))
+    assert (sol.objective, sol.n_splits, sol.n_y) == (56, 38, 18)
+
+
+def test_large_c_reproduces_naive_and_small_c_is_local():
+    m = grid(20, 20)
+    topo = quad_topology(m.p, m.t)
+    mid = topo.p[:, topo.edges].mean(axis=1)
+    mandatory = np.hypot(mid[0] - 0.5, mid[1] - 0.5) < 0.2
+    problem = formulate(topo, mandatory, c=1e3)
+    naive = naive_solution(problem)
+    sol = solve(problem)
+    assert sol.n_y == 0 and sol.objective == naive.objective
+    cheap = solve(formulate(topo, mandatory, c=1.0))
+    assert cheap.n_splits < naive.n_splits and cheap.n_y > 0
+
+
+def test_per_halfedge_costs_pick_the_cheap_rotation():
+    """A single quad, two adjacent mandatory edges: only one y is possible, at corner 1."""
+    m = grid(1, 1)
+    topo = quad_topology(m.p, m.t)
+    e0, e1 = topo.face_edges[0, 0], topo.face_edges[1, 0]
+    costs = np.array([[1.5], [9.0], [9.0], [9.0]])
+    sol = solve(formulate(topo, [e0, e1], c=costs))
+    assert sol.solver == "milp"
+    assert sol.y.tolist() == [[0, 1]]
+    assert sol.objective == 2 + 1.5
+    # Only the rotation that is used is charged: dearer than two more splits, it goes.
+    costs[0] = 3.0
+    sol = solve(formulate(topo, [e0, e1], c=costs))
+    assert sol.n_y == 0 and sol.objective == 4
+    # Per halfedge costs equal in each face reduce to the fast path.
+    assert solve(formulate(topo, [e0, e1], c=np.full((4, 1), 2.0))).solver == "tjoin"
+
+
+def test_region_costs_move_singularities_out():
+    m = grid(16, 16)
+    topo = quad_topology(m.p, m.t)
+    mid = topo.p[:, topo.edges].mean(axis=1)
+    mandatory = (np.abs(mid[0] - 0.5) < 0.13) & (np.abs(mid[1] - 0.5) < 0.13)
+    costs = region_costs(topo, 1e3, 1.0, where=lambda x, y: np.hypot(x - 0.5, y - 0.5) < 0.3)
+    sol = solve(formulate(topo, mandatory, c=costs))
+    centre = topo.p[:, topo.t[:, sol.y[:, 0]]].mean(axis=1)
+    assert sol.n_y > 0
+    assert (np.hypot(centre[0] - 0.5, centre[1] - 0.5) >= 0.3).all()
+
+
+def test_infeasible_three_mandatory_one_forbidden():
+    m = grid(1, 1)
+    topo = quad_topology(m.p, m.t)
+    e = topo.face_edges[:, 0]
+    with pytest.raises(InfeasibleRefinementError) as err:
+        solve(formulate(topo, e[:3], forbid=e[3:]))
+    assert err.value.faces.tolist() == [0]
+    assert set(err.value.edges.tolist()) == set(e.tolist())
+    with pytest.raises(InfeasibleRefinementError):
+        solve(formulate(topo, e[:3], forbid=e[3:]), "milp")
+
+
+def test_infeasible_no_y_face():
+    m = grid(1, 1)
+    topo = quad_topology(m.p, m.t)
+    e = topo.face_edges[:, 0]
+    # Two adjacent mandatory edges, the other two forbidden: only a y would do.
+    with pytest.raises(InfeasibleRefinementError, match="faces"):
+        solve(formulate(topo, e[:2], forbid=e[2:], no_y=[0]))
+    # With the y allowed it is feasible.
+    assert solve(formulate(topo, e[:2], forbid=e[2:])).n_y == 1
+
+
+def test_mandatory_and_forbidden_edge():
+    m = grid(2, 2)
+    with pytest.raises(InfeasibleRefinementError, match="both mandatory and forbidden") as err:
+        formulate(m, [3, 4], forbid=[4])
+    assert err.value.edges.tolist() == [4]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"split": []}, "empty"),
+        ({"split": [10**6]}, "out of range"),
+        ({"split": [-1]}, "out of range"),
+        ({"split": [0], "c": -1.0}, ">= 0"),
+        ({"split": [0], "c": np.ones(7)}, "shape"),
+        ({"split": [0], "scheme": "four"}, "scheme"),
+        ({"split": [0], "no_y": [99]}, "out of range"),
+        ({"split": np.ones(3, dtype=bool)}, "shape"),
+    ],
+)
+def test_bad_problem_input(kwargs, match):
+    with pytest.raises(InvalidProblemError, match=match):
+        formulate(grid(2, 2), **kwargs)
