@@ -20,7 +20,9 @@ from .formulation import RefinementProblem, evaluate, formulate, region_costs
 from .naive import naive_solution
 from .solution import RefinementSolution
 from .solve import solve
+from .templates import MeshHistory, RefinedMesh, apply_refinement
 from .topology import QuadTopology, check_quad_mesh, quad_topology
+from .validate import MeshReport, mesh_report, validate_refinement
 
 __version__ = "0.1.0"
 
@@ -34,6 +36,12 @@ __all__ = [
     "RefinementProblem",
     "RefinementSolution",
     "QuadTopology",
+    "MeshHistory",
+    "RefinedMesh",
+    "MeshReport",
+    "apply_refinement",
+    "mesh_report",
+    "validate_refinement",
     "check_quad_mesh",
     "evaluate",
     "formulate",

@@ -47,7 +47,9 @@ def annulus(n_around: int, n_along: int, *, r_inner: float = 1.0, r_outer: float
     idx = np.arange(p.shape[1]).reshape(n_along + 1, n_around)
     i, j = np.meshgrid(np.arange(n_along), np.arange(n_around), indexing="ij")
     jn = (j + 1) % n_around
-    t = np.vstack([idx[i, j].ravel(), idx[i, jn].ravel(), idx[i + 1, jn].ravel(), idx[i + 1, j].ravel()])
+    t = np.vstack(
+        [idx[i, j].ravel(), idx[i, jn].ravel(), idx[i + 1, jn].ravel(), idx[i + 1, j].ravel()]
+    )
     inner = np.stack([idx[0], np.roll(idx[0], -1)], axis=1)
     return MeshQuad1(p, t), inner
 

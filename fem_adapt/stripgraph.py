@@ -40,6 +40,11 @@ class StripGraph:
         The face of ``u`` (for turn and stop edges, the face they belong to).
     odd : (n_nodes,) bool array
         The set T (the boundary node is never in it: it is free).
+
+    Faces with a zero penalty have their zero-cost turn (and, for 3-refinement,
+    stop) edges contracted: node ``2 f + 1`` is merged into ``2 f`` (or both into
+    the boundary node), so no edge weighs zero; the split mask, from which the
+    objective is recomputed, is unaffected.
     """
 
     n_nodes: int
@@ -69,23 +74,40 @@ def strip_graph(problem: RefinementProblem) -> StripGraph:
     node0 = 2 * f0 + k0 % 2
     node1 = np.where(f1 >= 0, 2 * f1 + k1 % 2, boundary_node)
 
+    # A turn of cost 0 joins a face's two nodes for free, and in 3-refinement a stop
+    # of cost 0 makes them free: contract those edges instead of giving the
+    # matching library zero weights (fusion-blossom 0.2 panics on some of them).
+    node_map = np.arange(2 * m + 1)
+    zero = problem.allow_y & (problem.face_costs == 0)
+    zf = np.flatnonzero(zero)
+    if problem.scheme == "three":
+        node_map[2 * zf] = boundary_node
+        node_map[2 * zf + 1] = boundary_node
+    else:
+        node_map[2 * zf + 1] = 2 * zf
+    node0 = node_map[node0]
+    node1 = node_map[node1]
+    # Keep the boundary node second so that ``u`` is always a face node.
+    swap = node0 == boundary_node
+    node0, node1 = np.where(swap, node1, node0), np.where(swap, node0, node1)
+    face_of_u = np.where(swap, np.where(f1 >= 0, f1, f0), f0)
+
     mand = problem.mandatory
-    odd = np.zeros(2 * m + 1, dtype=bool)
     parity = np.bincount(node0[mand], minlength=2 * m + 1) + np.bincount(
         node1[mand], minlength=2 * m + 1
     )
-    odd[:] = parity % 2 == 1
+    odd = parity % 2 == 1
     odd[boundary_node] = False
 
-    free = ~mand & ~problem.forbidden
+    free = ~mand & ~problem.forbidden & (node0 != node1)
     e = np.flatnonzero(free)
     parts_u = [node0[e]]
     parts_v = [node1[e]]
     parts_w = [np.ones(e.size)]
     parts_l = [e]
-    parts_f = [f0[e]]
+    parts_f = [face_of_u[e]]
 
-    faces = np.flatnonzero(problem.allow_y)
+    faces = np.flatnonzero(problem.allow_y & ~zero)
     c = problem.face_costs[faces]
     parts_u.append(2 * faces)
     parts_v.append(2 * faces + 1)

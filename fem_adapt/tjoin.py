@@ -110,7 +110,9 @@ class _Subgraph:
         b = np.concatenate(
             [lv[regular], np.full(rim_u.sum(), self.omega), np.full(rim_v.sum(), self.omega)]
         )
-        idx = np.concatenate([np.flatnonzero(regular), np.flatnonzero(rim_u), np.flatnonzero(rim_v)])
+        idx = np.concatenate(
+            [np.flatnonzero(regular), np.flatnonzero(rim_u), np.flatnonzero(rim_v)]
+        )
         keep = _dedupe(a, b, g.weight[idx], n + 2)
         self.a, self.b, self.edge = a[keep], b[keep], idx[keep]
         self.weight = g.weight[self.edge]
@@ -138,7 +140,8 @@ class _Subgraph:
 def _match_fusion(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np.ndarray, float]:
     import fusion_blossom as fb
 
-    w = (2 * q * sub.weight).round().astype(np.int64)
+    # Weights are positive (zero-cost edges were contracted) unless rounding hit 0.
+    w = np.maximum((2 * q * sub.weight).round(), 2).astype(np.int64)
     edges = list(zip(sub.a.tolist(), sub.b.tolist(), w.tolist(), strict=True))
     init = fb.SolverInitializer(sub.n + 2, edges, [sub.boundary, sub.omega])
     solver = fb.SolverSerial(init)
@@ -251,7 +254,12 @@ def solve_tjoin(
         escaped = bool(np.any(sub.b[used] == sub.omega))
         log.debug(
             "tjoin round %d: radius %s, %d of %d nodes, %d odd, omega used: %s",
-            rounds, r if localize else "inf", sub.n, g.n_nodes - 1, odd.size, escaped,
+            rounds,
+            r if localize else "inf",
+            sub.n,
+            g.n_nodes - 1,
+            odd.size,
+            escaped,
         )
         if not escaped:
             break

@@ -120,7 +120,7 @@ def _brute_force(problem) -> float | None:
     topo = problem.topology
     free = np.flatnonzero(~problem.mandatory & ~problem.forbidden)
     assert free.size <= 16
-    codes = np.arange(2 ** free.size)
+    codes = np.arange(2**free.size)
     bits = (codes[:, None] >> np.arange(free.size)) & 1
     split = np.broadcast_to(problem.mandatory, (codes.size, topo.n_edges)).copy()
     split[:, free] = bits.astype(bool)
@@ -194,8 +194,9 @@ def test_cylinder_row_of_table_1():
     problem = formulate(topo, topo.edge_ids(inner), c=1.0)
     sol = solve(problem)
     splits_per_face = sol.split[topo.face_edges].sum(axis=0)
-    faces_out = int(topo.n_faces + (splits_per_face == 2).sum() + 3 * (splits_per_face == 4).sum()
-                    + sol.n_y)
+    faces_out = int(
+        topo.n_faces + (splits_per_face == 2).sum() + 3 * (splits_per_face == 4).sum() + sol.n_y
+    )
     assert (faces_out, sol.n_y) == (356, 18)
     assert sol.solver == "tjoin" and sol.optimal
 

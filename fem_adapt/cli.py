@@ -1,0 +1,502 @@
+"""The ``fem-adapt`` command line tool.
+
+Usage::
+
+    fem-adapt refine INPUT -o OUTPUT [--split-edges FILE] [--split-boundary TAG]
+                                     [--split-where EXPR] [-c C] [--three]
+                                     [--solver {auto,tjoin,milp} | --naive]
+                                     [--time-limit SECONDS] [--stats-json FILE]
+                                     [-v] [--quiet]
+    fem-adapt --version
+
+``refine`` reads INPUT (any meshio format), builds the mandatory set S as the union
+of the edges named by the ``--split-*`` options, solves the refinement problem,
+applies the templates, validates the result against the input and writes OUTPUT.
+
+Exit status
+-----------
+0
+    Success.
+1
+    Internal error (a bug in fem-adapt): one line ``fem-adapt: internal error: ...``
+    on stderr (``-v`` adds the traceback).
+2
+    Bad usage or bad input (any :class:`~fem_adapt.errors.FemAdaptError`): one
+    line ``fem-adapt: error: <message>`` on stderr.
+130
+    Interrupted.
+
+On any failure no OUTPUT nor stats file is created (an existing file at that path
+is left untouched): both are staged in temporary files next to their targets and
+moved into place only after everything succeeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import re
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FemAdaptError, InvalidProblemError
+from .topology import QuadTopology, quad_topology
+
+__all__ = ["main", "build_parser"]
+
+logger = logging.getLogger("fem_adapt.cli")
+
+PROG = "fem-adapt"
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_USAGE = 2
+
+# Keys every --stats-json file has; scripts rely on them.
+STATS_KEYS = ("faces", "vertices", "splits", "y", "objective", "bound", "solver", "seconds")
+
+
+class _UsageError(Exception):
+    """An argparse error, reported like every other error (one line, exit 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # type: ignore[override]
+        # argparse would print the usage block and exit; we want one line.
+        raise _UsageError(message)
+
+
+def _version() -> str:
+    try:
+        from . import __version__
+
+        return __version__
+    except Exception:  # a half-installed package must still answer --version
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return version("fem-adapt")
+        except PackageNotFoundError:
+            return "unknown"
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = _non_negative(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (subcommands, so that more can be added)."""
+    parser = _Parser(
+        prog=PROG,
+        description="Optimal conforming anisotropic refinement of all-quad meshes.",
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    common = _Parser(add_help=False)
+    noise = common.add_mutually_exclusive_group()
+    noise.add_argument(
+        "-v", "--verbose", action="count", default=0, help="log progress (-vv: debug)"
+    )
+    noise.add_argument(
+        "--quiet", action="store_true", help="print nothing but errors (no statistics)"
+    )
+
+    refine = sub.add_parser(
+        "refine",
+        parents=[common],
+        help="refine a quad mesh so that the given edges are split",
+        description=(
+            "Refine INPUT so that every edge of S is split, with the fewest splits and "
+            "y-configurations, and write the validated result to OUTPUT. S is the union "
+            "of all --split-* options; at least one is required."
+        ),
+    )
+    refine.add_argument("input", metavar="INPUT", help="input mesh (any meshio format)")
+    refine.add_argument(
+        "-o", "--output", required=True, metavar="OUTPUT", help="output mesh (written atomically)"
+    )
+    refine.add_argument(
+        "--split-edges",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="file with one edge a line: two input vertex indices (whitespace or comma "
+        "separated; '#' comments and blank lines ignored)",
+    )
+    refine.add_argument(
+        "--split-boundary",
+        action="append",
+        default=[],
+        metavar="TAG",
+        help="split every edge of this boundary tag (name or integer marker); repeatable",
+    )
+    refine.add_argument(
+        "--split-where",
+        action="append",
+        default=[],
+        metavar="EXPR",
+        help="split edges whose midpoint satisfies EXPR, a Python expression in x, y "
+        "(numpy arrays) and np returning a bool array, e.g. 'np.hypot(x, y) < 0.5'",
+    )
+    refine.add_argument(
+        "-c",
+        type=_non_negative,
+        default=1.0,
+        metavar="C",
+        help="penalty of one y-configuration relative to one split (default 1.0)",
+    )
+    refine.add_argument("--three", action="store_true", help="3-refinement (split edges in three)")
+    how = refine.add_mutually_exclusive_group()
+    how.add_argument(
+        "--solver", choices=("auto", "tjoin", "milp"), default="auto", help="default: auto"
+    )
+    how.add_argument(
+        "--naive",
+        action="store_true",
+        help="baseline: split every strip holding an edge of S instead of optimising",
+    )
+    refine.add_argument(
+        "--time-limit",
+        type=_positive,
+        default=60.0,
+        metavar="SECONDS",
+        help="time limit of the milp solver (default 60)",
+    )
+    refine.add_argument(
+        "--stats-json", metavar="FILE", help="also write the statistics as JSON to FILE"
+    )
+    refine.set_defaults(func=_cmd_refine)
+    return parser
+
+
+# ---------------------------------------------------------------------------
+# The mandatory set S
+# ---------------------------------------------------------------------------
+
+
+def _edge_lookup(topo: QuadTopology, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = topo.n_vertices
+    lo, hi = pairs.min(axis=1), pairs.max(axis=1)
+    keys = lo * n + hi
+    all_keys = topo.edges[0].astype(np.int64) * n + topo.edges[1]
+    idx = np.minimum(np.searchsorted(all_keys, keys), len(all_keys) - 1)
+    return idx, all_keys[idx] != keys
+
+
+_SEPARATORS = re.compile(r"[\s,]+")
+
+
+def _edges_from_file(path: str, topo: QuadTopology) -> np.ndarray:
+    """Edge ids listed in a --split-edges file."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InvalidProblemError(f"--split-edges {path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InvalidProblemError(f"--split-edges {path}: cannot read: {e}") from None
+    rows, numbers = [], []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        tokens = [tok for tok in _SEPARATORS.split(line) if tok]
+        if len(tokens) != 2 or not all(tok.isdigit() for tok in tokens):
+            raise InvalidProblemError(
+                f"{path}:{lineno}: expected two vertex indices (non-negative integers), "
+                f"got {raw.strip()!r}"
+            )
+        rows.append(lineno)
+        numbers.append((int(tokens[0]), int(tokens[1])))
+    if not numbers:
+        return np.zeros(0, dtype=np.int64)
+    pairs = np.array(numbers, dtype=np.int64)
+    lines = np.array(rows)
+    n = topo.n_vertices
+    out = (pairs >= n).any(axis=1)
+    if out.any():
+        i = int(np.flatnonzero(out)[0])
+        raise InvalidProblemError(
+            f"{path}:{lines[i]}: vertex index out of range in {pairs[i].tolist()}: the input "
+            f"mesh has vertices 0..{n - 1} ({int(out.sum())} such lines)"
+        )
+    same = pairs[:, 0] == pairs[:, 1]
+    idx, missing = _edge_lookup(topo, pairs)
+    bad = missing | same
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise InvalidProblemError(
+            f"{path}:{lines[i]}: vertices {pairs[i].tolist()} are not an edge of the input "
+            f"mesh ({int(bad.sum())} such lines)"
+        )
+    return idx
+
+
+def _edges_from_boundary(tag: str, mesh, topo: QuadTopology) -> np.ndarray:
+    named = mesh.boundaries or {}
+    key = tag if tag in named else None
+    if key is None:
+        try:  # "01" or " 1" name the integer marker 1
+            candidate = str(int(tag))
+        except ValueError:
+            candidate = None
+        if candidate in named:
+            key = candidate
+    if key is None:
+        available = ", ".join(sorted(named, key=lambda s: (not s.isdigit(), len(s), s)))
+        raise InvalidProblemError(
+            f"--split-boundary {tag!r}: unknown boundary tag; "
+            + (
+                f"the input has tags {available}"
+                if available
+                else "the input has no tagged boundaries"
+            )
+        )
+    return np.asarray(named[key], dtype=np.int64)
+
+
+def _edges_from_expression(expr: str, topo: QuadTopology) -> np.ndarray:
+    """Edges whose midpoint satisfies ``expr``.
+
+    The expression runs with no builtins and only ``np``, ``x``, ``y`` in scope:
+    that keeps typos from reaching unrelated names. It is not a sandbox; run the
+    tool only on expressions you would run as Python.
+    """
+    mid = 0.5 * (topo.p[:, topo.edges[0]] + topo.p[:, topo.edges[1]])
+    try:
+        code = compile(expr, "<--split-where>", "eval")
+    except SyntaxError as e:
+        raise InvalidProblemError(f"--split-where {expr!r}: invalid syntax: {e.msg}") from None
+    try:
+        with np.errstate(all="ignore"):
+            value = eval(code, {"__builtins__": {}, "np": np}, {"x": mid[0], "y": mid[1]})
+    except Exception as e:
+        raise InvalidProblemError(
+            f"--split-where {expr!r} failed: {type(e).__name__}: {' '.join(str(e).split())}"
+        ) from None
+    try:
+        mask = np.broadcast_to(np.asarray(value), (topo.n_edges,))
+    except ValueError:
+        mask = None
+    if mask is None or mask.dtype != bool:
+        got = np.asarray(value)
+        raise InvalidProblemError(
+            f"--split-where {expr!r} must give a bool array with one value per edge "
+            f"({topo.n_edges}), got {got.dtype} of shape {got.shape}"
+        )
+    return np.flatnonzero(mask)
+
+
+def _mandatory(args: argparse.Namespace, mesh, topo: QuadTopology) -> np.ndarray:
+    """The union of all --split-* options as an edge mask."""
+    sources: list[tuple[str, np.ndarray]] = []
+    for path in args.split_edges:
+        sources.append((f"--split-edges {path}", _edges_from_file(path, topo)))
+    for tag in args.split_boundary:
+        sources.append((f"--split-boundary {tag}", _edges_from_boundary(tag, mesh, topo)))
+    for expr in args.split_where:
+        sources.append((f"--split-where {expr!r}", _edges_from_expression(expr, topo)))
+    mask = np.zeros(topo.n_edges, dtype=bool)
+    for name, ids in sources:
+        logger.info("%s selects %d edges", name, len(ids))
+        mask[ids] = True
+    if not mask.any():
+        what = "; ".join(f"{name} selects no edge" for name, _ in sources)
+        raise InvalidProblemError(f"the mandatory set S is empty ({what}): nothing to refine")
+    return mask
+
+
+# ---------------------------------------------------------------------------
+# refine
+# ---------------------------------------------------------------------------
+
+
+def _json_number(value):
+    """JSON has no infinities: write them (and NaN) as null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _print_stats(stats: dict, output: str) -> None:
+    rows = [
+        ("input", f"{stats['input_faces']} faces, {stats['input_vertices']} vertices"),
+        ("output", f"{stats['faces']} faces, {stats['vertices']} vertices"),
+        ("S", f"{stats['mandatory']} mandatory edges ({stats['scheme']} scheme)"),
+        ("splits", str(stats["splits"])),
+        ("y", f"{stats['y']} (c = {stats['c']:g})"),
+        (
+            "objective",
+            f"{stats['objective']:g} (bound "
+            + ("-" if stats["bound"] is None else f"{stats['bound']:g}")
+            + (", optimal)" if stats["optimal"] else ")"),
+        ),
+        ("solver", f"{stats['solver']}, {stats['seconds']:.3f} s"),
+        ("min angle", f"{stats['min_angle_deg']:.3g} deg"),
+        ("written", output),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for key, value in rows:
+        print(f"{key:<{width}}  {value}")
+
+
+def _cmd_refine(args: argparse.Namespace) -> int:
+    # Imported here so that --version and --help work even if a solver backend is broken.
+    from .formulation import formulate
+    from .io import read_mesh, stage_mesh, stage_text
+    from .naive import naive_solution
+    from .solve import solve
+    from .templates import apply_refinement
+    from .validate import validate_refinement
+
+    if not (args.split_edges or args.split_boundary or args.split_where):
+        raise _UsageError(
+            "refine needs at least one of --split-edges, --split-boundary, --split-where"
+        )
+    started = time.perf_counter()
+    mesh = read_mesh(args.input)
+    topo = quad_topology(mesh.p, mesh.t, check=False)  # read_mesh checked it
+    split = _mandatory(args, mesh, topo)
+    scheme = "three" if args.three else "simple"
+    problem = formulate(topo, split, c=args.c, scheme=scheme)
+    if args.naive:
+        solution = naive_solution(problem)
+    else:
+        solution = solve(problem, args.solver, time_limit=args.time_limit)
+    logger.info("solved: %s", solution.summary())
+    refined = apply_refinement(mesh, solution)
+    report = validate_refinement(
+        refined,
+        reference=mesh,
+        mandatory_pairs=topo.edges[:, split].T,
+        y=solution.n_y,
+        subdivision=3 if args.three else 2,
+    )
+    stats = {
+        "faces": report.faces,
+        "vertices": report.vertices,
+        "splits": solution.n_splits,
+        "y": solution.n_y,
+        "objective": _json_number(float(solution.objective)),
+        "bound": _json_number(float(solution.bound)),
+        "solver": solution.solver,
+        "seconds": float(solution.seconds),
+        # extras
+        "optimal": bool(solution.optimal),
+        "gap": _json_number(float(solution.gap)),
+        "scheme": scheme,
+        "c": float(args.c),
+        "mandatory": int(split.sum()),
+        "input_faces": topo.n_faces,
+        "input_vertices": topo.n_vertices,
+        "min_angle_deg": report.min_angle_deg,
+        "max_angle_deg": report.max_angle_deg,
+        "valence_histogram": {str(k): v for k, v in report.valence_histogram.items()},
+        "input": str(args.input),
+        "output": str(args.output),
+    }
+    text = json.dumps(stats, indent=2, allow_nan=False) + "\n" if args.stats_json else None
+    staged = [stage_mesh(args.output, refined)]
+    try:
+        if text is not None:
+            staged.append(stage_text(args.stats_json, text))
+        done: list[Path] = []
+        try:
+            for s in staged:
+                done.append(s.commit())
+        except BaseException:
+            for path in done:  # all or nothing: do not leave the mesh without its stats
+                path.unlink(missing_ok=True)
+            raise
+    finally:
+        for s in staged:  # no-op for committed files; removes leftovers otherwise
+            s.discard()
+    total = time.perf_counter() - started
+    logger.info("done in %.3f s", total)
+    if not args.quiet:
+        _print_stats(stats, str(args.output))
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------
+# main
+# ---------------------------------------------------------------------------
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line tool.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Arguments without the program name; ``sys.argv[1:]`` by default.
+
+    Returns
+    -------
+    int
+        The exit status (see the module docstring): 0, 1 (internal error),
+        2 (bad usage or input) or 130 (interrupted).
+    """
+    parser = build_parser()
+    handler: logging.Handler | None = None
+    package = logging.getLogger("fem_adapt")
+    old_level = package.level
+    args = None
+    try:
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit as e:  # --help, --version
+            return int(e.code or 0) if not isinstance(e.code, str) else EXIT_USAGE
+        if args.quiet:
+            level = logging.ERROR
+        else:
+            level = (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter(f"{PROG}: %(levelname)s: %(message)s"))
+        package.addHandler(handler)
+        package.setLevel(level)
+        return args.func(args)
+    except _UsageError as e:
+        print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
+        return EXIT_USAGE
+    except FemAdaptError as e:
+        print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{PROG}: error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:
+        if args is not None and getattr(args, "verbose", 0):
+            logger.exception("internal error")
+        print(f"{PROG}: internal error: {type(e).__name__}: {_one_line(e)}", file=sys.stderr)
+        return EXIT_INTERNAL
+    finally:
+        if handler is not None:
+            package.removeHandler(handler)
+        package.setLevel(old_level)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

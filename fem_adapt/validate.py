@@ -1,0 +1,415 @@
+"""Check that a refined quad mesh is a valid, conforming refinement of its input.
+
+:func:`validate_refinement` is the last line of defence between a refinement and
+a user's solver: it re-derives everything from the output arrays instead of
+trusting the templates, so that a bug anywhere upstream surfaces as one
+:class:`~fem_adapt.errors.InvalidMeshError` naming the culprit rather than as a
+singular stiffness matrix later. :func:`mesh_report` computes the statistics
+shown by the command line tool.
+
+All checks are vectorised over cells, edges and boundary vertices.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import InvalidMeshError, _preview
+from .topology import QuadTopology, check_quad_mesh, corner_cross_products, quad_topology
+
+__all__ = ["MeshReport", "mesh_report", "validate_refinement"]
+
+logger = logging.getLogger(__name__)
+
+# Two boundary edges leaving a vertex closer than this angle (radians) overlap.
+# Round-off on directions is ~1e-16; genuine meshes never come near 1e-9 rad.
+_FOLD_ANGLE = 1e-9
+# Relative (to the bounding-box diagonal) tolerance for locating split points.
+_POINT_RTOL = 1e-9
+
+
+@dataclass(frozen=True)
+class MeshReport:
+    """Statistics of a quad mesh.
+
+    Attributes
+    ----------
+    faces : int
+        Number of cells.
+    vertices : int
+        Number of vertices.
+    edges : int
+        Number of edges.
+    valence_histogram : dict of int to int
+        Valence (number of incident edges) -> number of *interior* vertices.
+    boundary_valence_histogram : dict of int to int
+        The same for boundary vertices.
+    y : int
+        Number of y-configurations inserted by the refinement (given by the caller,
+        it cannot be recovered from the output mesh alone).
+    min_angle_deg, max_angle_deg : float
+        Extreme corner angles over all cells, in degrees.
+    area : float
+        Total area (positive whatever the orientation).
+    boundary_length : float
+        Total length of the boundary edges.
+    orientation : int
+        +1 for counter-clockwise cells, -1 for clockwise.
+    """
+
+    faces: int
+    vertices: int
+    edges: int
+    valence_histogram: dict[int, int] = field(default_factory=dict)
+    boundary_valence_histogram: dict[int, int] = field(default_factory=dict)
+    y: int = 0
+    min_angle_deg: float = float("nan")
+    max_angle_deg: float = float("nan")
+    area: float = 0.0
+    boundary_length: float = 0.0
+    orientation: int = 1
+
+    def as_dict(self) -> dict:
+        """Plain Python numbers, ready for :func:`json.dumps`.
+
+        Histogram keys are kept as ints; :mod:`json` writes them as strings.
+        """
+        d = asdict(self)
+        d["valence_histogram"] = {int(k): int(v) for k, v in self.valence_histogram.items()}
+        d["boundary_valence_histogram"] = {
+            int(k): int(v) for k, v in self.boundary_valence_histogram.items()
+        }
+        return d
+
+
+def _arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(p, t)`` of a RefinedMesh, MeshQuad1, QuadTopology or ``(p, t)`` pair."""
+    if isinstance(mesh, tuple) and len(mesh) == 2:
+        p, t = mesh
+    else:
+        # A RefinedMesh wraps the MeshQuad1 in ``.mesh``; unwrap it first.
+        inner = getattr(mesh, "mesh", None)
+        if inner is not None and hasattr(inner, "t"):
+            mesh = inner
+        p = getattr(mesh, "p", None)
+        t = getattr(mesh, "t", None)
+        if p is None or t is None:
+            raise InvalidMeshError(
+                f"expected a RefinedMesh, a MeshQuad1 or a (p, t) pair, got {type(mesh).__name__}"
+            )
+    p = np.asarray(p, dtype=np.float64)
+    t = np.asarray(t)
+    if t.ndim != 2 or t.shape[0] != 4:
+        rows = t.shape[0] if t.ndim == 2 else t.ndim
+        raise InvalidMeshError(
+            f"cells must be quads (an array of shape (4, M)), got shape {t.shape}"
+            + (f": {rows}-vertex cells" if t.ndim == 2 else "")
+        )
+    return p, t
+
+
+def _corner_angles(p: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Interior angle at each corner in radians, shape (4, M)."""
+    x = p[:, t]
+    nxt = np.roll(x, -1, axis=1) - x
+    prv = np.roll(x, 1, axis=1) - x
+    cross = nxt[0] * prv[1] - nxt[1] * prv[0]
+    dot = np.einsum("ikm,ikm->km", nxt, prv)
+    return np.arctan2(np.abs(cross), dot)
+
+
+def _cell_areas(p: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Signed area of each cell, (M,); positive for counter-clockwise cells.
+
+    Half the cross product of the diagonals: exact for any quad and, being built
+    from coordinate differences, free of the cancellation the shoelace formula
+    suffers far from the origin.
+    """
+    d1 = p[:, t[2]] - p[:, t[0]]
+    d2 = p[:, t[3]] - p[:, t[1]]
+    return 0.5 * (d1[0] * d2[1] - d1[1] * d2[0])
+
+
+def _boundary_halfedges(topo: QuadTopology) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end vertices of boundary edges, traversed as their cell does."""
+    b = np.flatnonzero(topo.boundary)
+    f = topo.edge_faces[0, b]
+    k = topo.edge_local[0, b]
+    return topo.t[k, f], topo.t[(k + 1) % 4, f]
+
+
+def _histogram(values: np.ndarray) -> dict[int, int]:
+    keys, counts = np.unique(values, return_counts=True)
+    return {int(k): int(c) for k, c in zip(keys, counts, strict=True)}
+
+
+def _report(topo: QuadTopology, y: int) -> MeshReport:
+    p, t = topo.p, topo.t
+    valence = np.bincount(topo.edges.ravel(), minlength=topo.n_vertices)
+    on_boundary = np.zeros(topo.n_vertices, dtype=bool)
+    on_boundary[topo.edges[:, topo.boundary].ravel()] = True
+    angles = np.degrees(_corner_angles(p, t))
+    e = topo.edges[:, topo.boundary]
+    length = float(np.linalg.norm(p[:, e[1]] - p[:, e[0]], axis=0).sum())
+    return MeshReport(
+        faces=topo.n_faces,
+        vertices=topo.n_vertices,
+        edges=topo.n_edges,
+        valence_histogram=_histogram(valence[~on_boundary]),
+        boundary_valence_histogram=_histogram(valence[on_boundary]),
+        y=int(y),
+        min_angle_deg=float(angles.min()),
+        max_angle_deg=float(angles.max()),
+        area=float(abs(_cell_areas(p, t).sum())),
+        boundary_length=length,
+        orientation=topo.orientation,
+    )
+
+
+def mesh_report(mesh, *, y: int = 0) -> MeshReport:
+    """Statistics of a quad mesh.
+
+    Parameters
+    ----------
+    mesh : RefinedMesh, skfem.MeshQuad1 or (p, t) pair
+    y : int
+        Number of y-configurations to record in the report.
+
+    Returns
+    -------
+    MeshReport
+
+    Raises
+    ------
+    InvalidMeshError
+        When the mesh is not a valid quad mesh (see :func:`~fem_adapt.topology.quad_topology`).
+    """
+    p, t = _arrays(mesh)
+    return _report(quad_topology(p, t), y)
+
+
+def _check_folds(topo: QuadTopology) -> None:
+    """Raise if two boundary edges leave one vertex in the same direction.
+
+    A hanging vertex ``m`` on the edge ``(a, b)`` of a coarse cell makes the
+    three edges ``(a, b)``, ``(a, m)`` and ``(m, b)`` boundary edges of the
+    topology. At ``a`` the boundary then arrives along ``b -> a`` and leaves along
+    ``a -> m``: the boundary folds back onto itself, a zero angle no genuine
+    boundary has. Every (incoming, outgoing) pair at a vertex is tested, so
+    vertices where the boundary touches itself are covered too.
+    """
+    p = topo.p
+    start, end = _boundary_halfedges(topo)
+    nb = start.size
+    if nb == 0:
+        return
+    n = topo.n_vertices
+    out_order = np.argsort(start, kind="stable")
+    count_out = np.bincount(start, minlength=n)
+    first_out = np.cumsum(count_out) - count_out
+    # Pair each incoming halfedge j (ending at v) with every outgoing one at v.
+    rep = count_out[end]
+    j = np.repeat(np.arange(nb), rep)
+    offset = np.arange(rep.sum()) - np.repeat(np.cumsum(rep) - rep, rep)
+    o = out_order[first_out[end[j]] + offset]
+    u = p[:, end[o]] - p[:, start[o]]  # leaving v
+    w = p[:, start[j]] - p[:, end[j]]  # incoming edge reversed: also leaving v
+    cross = u[0] * w[1] - u[1] * w[0]
+    dot = np.einsum("ij,ij->j", u, w)
+    folded = np.arctan2(np.abs(cross), dot) <= _FOLD_ANGLE
+    if not folded.any():
+        return
+    bad = np.flatnonzero(folded)
+    i = bad[0]
+    v = int(end[j[i]])
+    lu, lw = np.linalg.norm(u[:, i]), np.linalg.norm(w[:, i])
+    short, long_ = ((start[o[i]], end[o[i]]), (start[j[i]], end[j[i]]))
+    if lu > lw:
+        short, long_ = long_, short
+    hanging = int(short[1] if short[0] == v else short[0])
+    far = int(long_[1] if long_[0] == v else long_[0])
+    raise InvalidMeshError(
+        f"the mesh is not conforming: vertex {hanging} at ({p[0, hanging]:.6g}, "
+        f"{p[1, hanging]:.6g}) hangs on edge ({min(v, far)}, {max(v, far)}) (boundary edges "
+        f"({int(short[0])}, {int(short[1])}) and ({int(long_[0])}, {int(long_[1])}) overlap "
+        f"at vertex {v}; {bad.size} such vertices in all)"
+    )
+
+
+def _check_close(name: str, got: float, expected: float, rtol: float, hint: str) -> None:
+    if abs(got - expected) > rtol * max(abs(expected), np.finfo(float).tiny):
+        raise InvalidMeshError(
+            f"total {name} {got:.17g} differs from the input's {expected:.17g} "
+            f"(relative difference {abs(got - expected) / max(abs(expected), 1e-300):.3g} > "
+            f"rtol {rtol:g}): {hint}"
+        )
+
+
+def _check_mandatory(
+    topo: QuadTopology,
+    pairs: np.ndarray,
+    reference_p: np.ndarray | None,
+    subdivision: int | None,
+) -> None:
+    p = topo.p
+    n = topo.n_vertices
+    pairs = np.asarray(pairs)
+    if pairs.size == 0:
+        return
+    if not np.issubdtype(pairs.dtype, np.integer):
+        raise InvalidMeshError(f"mandatory_pairs must be integer vertex indices, got {pairs.dtype}")
+    pairs = pairs.astype(np.int64).reshape(-1, 2)
+    if reference_p is not None:
+        n_ref = reference_p.shape[1]
+        limit = n_ref
+        # The pairs name input vertices; that only means something in the output
+        # if the refinement kept the input vertices first and in place.
+        scale = max(float(np.ptp(reference_p, axis=1).max(initial=0.0)), 1.0)
+        if n < n_ref or not np.allclose(p[:, :n_ref], reference_p, rtol=0, atol=1e-12 * scale):
+            moved = (
+                np.arange(n_ref)
+                if n < n_ref
+                else np.flatnonzero(
+                    np.any(np.abs(p[:, :n_ref] - reference_p) > 1e-12 * scale, axis=0)
+                )
+            )
+            raise InvalidMeshError(
+                f"the refinement does not keep the input vertices: input vertices "
+                f"{_preview(moved)} are missing or moved in the output"
+            )
+    else:
+        limit = n
+    out = (pairs < 0) | (pairs >= limit)
+    if out.any():
+        rows = np.flatnonzero(out.any(axis=1))
+        raise InvalidMeshError(
+            f"mandatory pairs {_preview(rows)} name vertices outside 0..{limit - 1} "
+            f"(pair {rows[0]}: {pairs[rows[0]].tolist()})"
+        )
+    lo, hi = pairs.min(axis=1), pairs.max(axis=1)
+    keys = lo * n + hi
+    edge_keys = topo.edges[0].astype(np.int64) * n + topo.edges[1]
+    unsplit = np.isin(keys, edge_keys)
+    if unsplit.any():
+        rows = np.flatnonzero(unsplit)
+        a, b = pairs[rows[0]]
+        raise InvalidMeshError(
+            f"mandatory edge ({a}, {b}) was not split: it is still an edge of the refined "
+            f"mesh ({rows.size} unsplit mandatory edges in all, pairs {_preview(rows)})"
+        )
+    if subdivision is None:
+        return
+    if subdivision < 2:
+        raise InvalidMeshError(f"subdivision must be >= 2, got {subdivision}")
+    a, b = p[:, pairs[:, 0]], p[:, pairs[:, 1]]
+    frac = np.arange(1, subdivision) / subdivision  # (s-1,)
+    expected = a[:, :, None] + (b - a)[:, :, None] * frac  # (2, K, s-1)
+    flat = expected.reshape(2, -1)
+    diag = float(np.linalg.norm(np.ptp(p, axis=1)))
+    dist, _ = cKDTree(p.T).query(flat.T, distance_upper_bound=_POINT_RTOL * max(diag, 1e-300))
+    missing = ~np.isfinite(dist).reshape(pairs.shape[0], subdivision - 1).all(axis=1)
+    if missing.any():
+        rows = np.flatnonzero(missing)
+        a0, b0 = pairs[rows[0]]
+        where = ", ".join(f"({x:.6g}, {y:.6g})" for x, y in expected[:, rows[0]].T)
+        raise InvalidMeshError(
+            f"mandatory edge ({a0}, {b0}) is not split into {subdivision} equal parts: no "
+            f"output vertex at {where} ({rows.size} such edges in all, pairs {_preview(rows)})"
+        )
+
+
+def validate_refinement(
+    refined,
+    *,
+    reference=None,
+    mandatory_pairs: np.ndarray | None = None,
+    y: int = 0,
+    rtol: float = 1e-12,
+    subdivision: int | None = None,
+) -> MeshReport:
+    """Check a refined mesh and return its statistics.
+
+    Checks, in this order: every cell is a quad; indices in range, no repeated,
+    unused or duplicate vertices (:func:`~fem_adapt.topology.check_quad_mesh`);
+    every corner Jacobian has the sign of the mesh orientation (which also rules
+    out mixed orientation); every edge lies in at most two cells, traversed in
+    opposite directions (:func:`~fem_adapt.topology.quad_topology`); no hanging
+    vertex (no two boundary edges overlap); with ``reference``, total area and
+    boundary length equal the input's; with ``mandatory_pairs``, no mandatory
+    edge survives as an edge of the output.
+
+    Parameters
+    ----------
+    refined : RefinedMesh, skfem.MeshQuad1 or (p, t) pair
+        The mesh to check.
+    reference : skfem.MeshQuad1 or (p, t) pair, optional
+        The input mesh. Its sides must be straight, so that refinement keeps the
+        area; a hanging vertex adds the length of the edge it hangs on, twice,
+        to the boundary length, so this comparison catches non-conformity the
+        geometric test might miss.
+    mandatory_pairs : (K, 2) int array, optional
+        Vertex pairs of input edges that had to be split. The refinement keeps
+        input vertex indices, so none of the pairs may be an output edge. With
+        ``reference`` the output is first checked to start with the input
+        vertices, unmoved.
+    y : int
+        Number of y-configurations, recorded in the report.
+    rtol : float
+        Relative tolerance of the area and boundary-length comparisons.
+    subdivision : int, optional
+        Also require output vertices splitting each mandatory edge into this many
+        equal parts: 2 for 2-refinement (the midpoint), 3 for 3-refinement. By
+        default only "no longer an edge" is checked.
+
+    Returns
+    -------
+    MeshReport
+        Statistics of ``refined``.
+
+    Raises
+    ------
+    InvalidMeshError
+        At the first failed check, naming the cells, edges or vertices involved.
+    """
+    p, t = _arrays(refined)
+    check_quad_mesh(p, t)
+    topo = quad_topology(p, t, check=False)
+    # check_quad_mesh accepts four equal-signed Jacobians per cell; confirm the
+    # sign is the mesh's (it is, unless the orientation test above changes).
+    cross = corner_cross_products(topo.p, topo.t) * topo.orientation
+    if not (cross > 0).all():
+        cells = np.flatnonzero(~(cross > 0).all(axis=0))
+        raise InvalidMeshError(
+            f"cells {_preview(cells)} have non-positive corner Jacobians: cell {cells[0]} has "
+            f"{np.round(cross[:, cells[0]], 12).tolist()} (orientation {topo.orientation:+d})"
+        )
+    _check_folds(topo)
+    report = _report(topo, y)
+    ref_p = None
+    if reference is not None:
+        ref_p, ref_t = _arrays(reference)
+        ref_topo = quad_topology(ref_p, ref_t)
+        ref_report = _report(ref_topo, 0)
+        _check_close(
+            "area",
+            report.area,
+            ref_report.area,
+            rtol,
+            "cells overlap, or part of the domain is not covered",
+        )
+        _check_close(
+            "boundary length",
+            report.boundary_length,
+            ref_report.boundary_length,
+            rtol,
+            "the refinement is not conforming (a hanging vertex or a gap between cells) "
+            "or moved the boundary",
+        )
+    if mandatory_pairs is not None:
+        _check_mandatory(topo, mandatory_pairs, ref_p, subdivision)
+    logger.debug("validated refinement: %s", report)
+    return report

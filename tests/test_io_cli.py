@@ -1,0 +1,733 @@
+"""Mesh I/O through meshio and the fem-adapt command line tool, end to end."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+
+import fem_adapt.io as fio
+from fem_adapt import InvalidMeshError, MeshReadError, quad_topology
+from fem_adapt.cli import STATS_KEYS, main
+from fem_adapt.io import MeshWriteError, read_mesh, stage_mesh, write_mesh
+from fem_adapt.meshes import grid
+from fem_adapt.validate import validate_refinement
+
+DATA = Path(__file__).parent / "data"
+STAR = DATA / "star.vtk"
+AIRFOIL = DATA / "n0012_113-33.su2"
+
+
+# ---------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------
+
+
+def ccw_grid(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) points and (M, 4) counter-clockwise quads, meshio layout."""
+    x, y = np.meshgrid(np.arange(nx + 1.0), np.arange(ny + 1.0), indexing="ij")
+    p = np.column_stack([x.ravel(), y.ravel()])
+    idx = np.arange(len(p)).reshape(nx + 1, ny + 1)
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    q = np.column_stack(
+        [idx[i, j].ravel(), idx[i + 1, j].ravel(), idx[i + 1, j + 1].ravel(), idx[i, j + 1].ravel()]
+    )
+    return p, q
+
+
+def pad3(p: np.ndarray, z: float | np.ndarray = 0.0) -> np.ndarray:
+    return np.column_stack([p, np.broadcast_to(z, (len(p),))])
+
+
+def write(path: Path, points, cells, **kwargs) -> Path:
+    meshio.write(path, meshio.Mesh(points, cells, **kwargs))
+    return path
+
+
+def tagged_grid(path: Path, nx: int = 4, ny: int = 3) -> Path:
+    """A grid with its bottom (tag 1) and top (tag 2) sides as tagged line cells."""
+    p, q = ccw_grid(nx, ny)
+    bottom = np.flatnonzero(p[:, 1] == 0)
+    top = np.flatnonzero(p[:, 1] == ny)
+    lines = np.vstack(
+        [np.column_stack([bottom[:-1], bottom[1:]]), np.column_stack([top[:-1], top[1:]])]
+    )
+    tags = np.r_[np.full(nx, 1), np.full(nx, 2)].astype(np.int32)
+    return write(
+        path,
+        pad3(p),
+        [("quad", q), ("line", lines)],
+        cell_data={"cell_tags": [np.full(len(q), 7, np.int32), tags]},
+    )
+
+
+def files_in(directory: Path) -> set[str]:
+    return {f.name for f in directory.iterdir()}
+
+
+# ---------------------------------------------------------------------------
+# reading
+# ---------------------------------------------------------------------------
+
+
+def test_read_star():
+    mesh = read_mesh(STAR)
+    assert mesh.t.shape == (4, 20)
+    assert mesh.p.shape == (2, 31)
+    assert mesh.boundaries is None
+    assert set(mesh.subdomains) == {"1"}
+    assert np.array_equal(mesh.subdomains["1"], np.arange(20))
+
+
+def test_read_airfoil(capfd):
+    mesh = read_mesh(AIRFOIL)
+    assert mesh.t.shape == (4, 3584)
+    assert {k: len(v) for k, v in mesh.boundaries.items()} == {
+        "1": 64,
+        "2": 176,
+        "airfoil": 64,
+        "farfield": 176,
+    }
+    assert np.array_equal(mesh.boundaries["1"], mesh.boundaries["airfoil"])
+    # The tags are boundary facets, in skfem's numbering.
+    boundary = set(mesh.boundary_facets().tolist())
+    assert set(mesh.boundaries["1"].tolist()) | set(mesh.boundaries["2"].tolist()) == boundary
+    assert mesh.subdomains is None  # SU2 volume cells carry tag 0: untagged
+    # meshio's "tags of string type" warning is not printed.
+    assert "Warning" not in capfd.readouterr().err
+
+
+def test_topology_edges_are_skfem_facets():
+    mesh = read_mesh(AIRFOIL)
+    assert np.array_equal(quad_topology(mesh.p, mesh.t).edges, mesh.facets)
+
+
+def test_read_tagged_lines_and_clockwise(tmp_path):
+    path = tagged_grid(tmp_path / "g.vtu")
+    mesh = read_mesh(path)
+    assert sorted(mesh.boundaries) == ["1", "2"]
+    assert len(mesh.boundaries["1"]) == 4
+    mids = mesh.p[:, mesh.facets[:, mesh.boundaries["2"]]].mean(axis=1)
+    assert np.allclose(mids[1], 3.0)
+    assert list(mesh.subdomains) == ["7"]
+    # The same mesh, clockwise.
+    p, q = ccw_grid(2, 2)
+    cw = read_mesh(write(tmp_path / "cw.vtk", pad3(p), [("quad", q[:, ::-1])]))
+    assert quad_topology(cw.p, cw.t).orientation == -1
+
+
+def test_read_gmsh_physical_names(tmp_path):
+    p, q = ccw_grid(2, 1)
+    path = tmp_path / "g.msh"
+    mesh = meshio.Mesh(
+        pad3(p),
+        [("quad", q), ("line", np.array([[0, 2], [2, 4]]))],
+        cell_data={
+            "gmsh:physical": [np.array([3, 3], np.int32), np.array([5, 5], np.int32)],
+            "gmsh:geometrical": [np.array([1, 1], np.int32), np.array([1, 1], np.int32)],
+        },
+        field_data={"inlet": np.array([5, 1]), "fluid": np.array([3, 2])},
+    )
+    meshio.write(path, mesh, file_format="gmsh22")
+    m = read_mesh(path)
+    assert sorted(m.boundaries) == ["5", "inlet"]
+    assert sorted(m.subdomains) == ["3", "fluid"]
+    assert len(m.boundaries["inlet"]) == 2
+
+
+def test_constant_z_is_dropped(tmp_path):
+    p, q = ccw_grid(2, 2)
+    m = read_mesh(write(tmp_path / "z.vtu", pad3(p, 5.0), [("quad", q)]))
+    assert m.p.shape == (2, 9)
+
+
+def test_non_planar_mesh_is_rejected(tmp_path):
+    p, q = ccw_grid(2, 2)
+    z = np.zeros(len(p))
+    z[4] = 0.1
+    with pytest.raises(MeshReadError, match=r"z\.vtu: the mesh is not planar.*point 4"):
+        read_mesh(write(tmp_path / "z.vtu", pad3(p, z), [("quad", q)]))
+
+
+def test_missing_and_unreadable_files(tmp_path):
+    with pytest.raises(MeshReadError, match="nothere.vtu: no such file"):
+        read_mesh(tmp_path / "nothere.vtu")
+    with pytest.raises(MeshReadError, match="is a directory"):
+        read_mesh(tmp_path)
+    junk = tmp_path / "junk.vtu"
+    junk.write_text("this is not xml")
+    with pytest.raises(MeshReadError, match="junk.vtu: meshio could not read it as vtu"):
+        read_mesh(junk)
+    unknown = tmp_path / "mesh.xyz"
+    unknown.write_text("1 2 3")
+    with pytest.raises(MeshReadError, match="unknown extension '.xyz'"):
+        read_mesh(unknown)
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root reads anything")
+def test_permission_denied(tmp_path):
+    path = tagged_grid(tmp_path / "g.vtu")
+    path.chmod(0)
+    with pytest.raises(MeshReadError, match="cannot read"):
+        read_mesh(path)
+
+
+def test_triangles_are_rejected(tmp_path):
+    p, _ = ccw_grid(1, 1)
+    tri = np.array([[0, 2, 3], [0, 3, 1]])
+    with pytest.raises(MeshReadError, match=r"no quad cells \(found 2 triangle\)"):
+        read_mesh(write(tmp_path / "t.vtu", pad3(p), [("triangle", tri)]))
+
+
+def test_mixed_cells_are_rejected(tmp_path):
+    p, q = ccw_grid(2, 1)
+    tri = np.array([[2, 4, 5]])
+    with pytest.raises(MeshReadError, match="mixed cell types: 2 quad and 1 triangle cells"):
+        read_mesh(write(tmp_path / "m.vtu", pad3(p), [("quad", q), ("triangle", tri)]))
+
+
+def test_quadratic_quads_are_rejected(tmp_path):
+    x, y = np.meshgrid([0.0, 0.5, 1.0], [0.0, 0.5, 1.0], indexing="ij")
+    p = np.column_stack([x.ravel(), y.ravel()])
+    quad9 = np.array([[0, 6, 8, 2, 3, 7, 5, 1, 4]])
+    with pytest.raises(MeshReadError, match="only linear quads are supported, found 1 quad9"):
+        read_mesh(write(tmp_path / "q9.vtu", pad3(p), [("quad9", quad9)]))
+
+
+def test_invalid_meshes_name_the_culprit(tmp_path):
+    p, q = ccw_grid(2, 1)
+    with pytest.raises(InvalidMeshError, match=r"u.vtu: points \[6\] are used by no cell"):
+        read_mesh(write(tmp_path / "u.vtu", pad3(np.vstack([p, [9, 9]])), [("quad", q)]))
+    dup = np.vstack([p, p[2]])
+    q2 = q.copy()
+    q2[1, 0] = 6
+    with pytest.raises(InvalidMeshError, match="d.vtu: points 2 and 6 are duplicates"):
+        read_mesh(write(tmp_path / "d.vtu", pad3(dup), [("quad", q2)]))
+    q3 = q.copy()
+    q3[1] = q3[1, ::-1]
+    with pytest.raises(InvalidMeshError, match=r"i.vtu: cells \[.*\] are inverted"):
+        read_mesh(write(tmp_path / "i.vtu", pad3(p), [("quad", q3)]))
+
+
+def non_manifold(path: Path) -> Path:
+    """Three quads sharing edge (0, 1)."""
+    p = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [1, -1], [0, -1], [1, 0.5], [0, 0.5]], float)
+    q = np.array([[0, 1, 2, 3], [1, 0, 5, 4], [0, 1, 6, 7]])
+    return write(path, pad3(p), [("quad", q)])
+
+
+def test_non_manifold_is_rejected(tmp_path):
+    with pytest.raises(InvalidMeshError, match=r"nm.vtu: edges are non-manifold: edge \(0, 1\)"):
+        read_mesh(non_manifold(tmp_path / "nm.vtu"))
+
+
+def test_tagged_line_that_is_not_an_edge(tmp_path):
+    p, q = ccw_grid(2, 2)
+    path = write(
+        tmp_path / "l.vtu",
+        pad3(p),
+        [("quad", q), ("line", np.array([[0, 3], [0, 8]]))],
+        cell_data={"boundary": [np.full(4, -1, np.int32), np.array([1, 1], np.int32)]},
+    )
+    with pytest.raises(
+        MeshReadError, match=r"line cell 1 \(points \[0, 8\], tag 1\) is not an edge"
+    ):
+        read_mesh(path)
+
+
+# ---------------------------------------------------------------------------
+# writing
+# ---------------------------------------------------------------------------
+
+
+def refined_airfoil():
+    from fem_adapt import formulate, solve
+    from fem_adapt.templates import apply_refinement
+
+    mesh = read_mesh(AIRFOIL)
+    split = mesh.boundaries["1"]
+    return mesh, apply_refinement(mesh, solve(formulate(mesh, split))), split
+
+
+def test_vtu_round_trip_of_a_tagged_mesh(tmp_path):
+    mesh = read_mesh(AIRFOIL).with_subdomains({"front": np.arange(10)})
+    path = write_mesh(tmp_path / "a.vtu", mesh)
+    assert files_in(tmp_path) == {"a.vtu"}
+    back = read_mesh(path)
+    assert np.array_equal(back.p, mesh.p) and np.array_equal(back.t, mesh.t)
+    for name in ("1", "2"):
+        assert np.array_equal(back.boundaries[name], mesh.boundaries[name])
+    # VTU keeps integer tags; the name "front" had no integer: it got the next one.
+    assert [np.array_equal(v, np.arange(10)) for v in back.subdomains.values()] == [True]
+
+
+def test_vtu_round_trip_of_a_refined_mesh(tmp_path):
+    mesh, refined, split = refined_airfoil()
+    path = write_mesh(tmp_path / "r.vtu", refined)
+    raw = meshio.read(path)
+    quads = [i for i, c in enumerate(raw.cells) if c.type == "quad"][0]
+    for name in ("parent", "origin", "template", "y_region"):
+        assert name in raw.cell_data, name
+    assert np.array_equal(raw.cell_data["parent"][quads], refined.parent)
+    param = raw.cell_data["param"][quads]
+    assert param.shape == (refined.mesh.t.shape[1], 8)
+    assert np.allclose(param[:, 2], refined.history.param[0, 1])  # x of corner 1
+    assert np.allclose(param[:, 3], refined.history.param[1, 1])  # y of corner 1
+    back = read_mesh(path)
+    assert np.array_equal(back.t, refined.mesh.t)
+    assert np.allclose(back.p, refined.mesh.p, rtol=0, atol=1e-15)
+    assert np.array_equal(back.boundaries["1"], refined.mesh.boundaries["1"])
+    assert back.subdomains is None
+    validate_refinement(back, reference=mesh, mandatory_pairs=mesh.facets[:, split].T)
+
+
+@pytest.mark.parametrize("ext", ["vtk", "msh", "su2", "mesh"])
+def test_round_trip_other_formats(tmp_path, ext):
+    mesh = read_mesh(AIRFOIL)
+    back = read_mesh(write_mesh(tmp_path / f"a.{ext}", mesh))
+    assert np.allclose(back.p, mesh.p, rtol=0, atol=1e-12)
+    assert np.array_equal(back.t, mesh.t)
+    for name in ("1", "2"):
+        assert np.array_equal(back.boundaries[name], mesh.boundaries[name])
+    if ext in ("msh", "su2"):  # physical / marker names survive
+        assert np.array_equal(back.boundaries["airfoil"], mesh.boundaries["1"])
+    assert files_in(tmp_path) == {f"a.{ext}"}
+
+
+def test_xdmf_needs_h5py_or_writes_both_files(tmp_path):
+    mesh = grid(2, 2)
+    try:
+        import h5py  # noqa: F401
+    except ImportError:
+        with pytest.raises(MeshWriteError, match="needs the Python package h5py"):
+            write_mesh(tmp_path / "a.xdmf", mesh)
+        assert files_in(tmp_path) == set()
+    else:
+        write_mesh(tmp_path / "a.xdmf", mesh)
+        assert files_in(tmp_path) == {"a.xdmf", "a.h5"}
+        assert read_mesh(tmp_path / "a.xdmf").t.shape == mesh.t.shape
+
+
+@pytest.fixture
+def sidecar_format():
+    """A meshio format writing a main file and an .h5 sidecar, like XDMF."""
+
+    def writer(filename, mesh):
+        Path(filename).with_suffix(".h5").write_text("heavy data")
+        Path(filename).write_text(f"light data -> {Path(filename).with_suffix('.h5').name}")
+
+    meshio.register_format("fake-sidecar", [".fks"], None, {"fake-sidecar": writer})
+    yield
+    meshio.deregister_format("fake-sidecar")
+
+
+def test_sidecar_files_are_moved_together(tmp_path, sidecar_format):
+    write_mesh(tmp_path / "out.fks", grid(1, 1))
+    assert files_in(tmp_path) == {"out.fks", "out.h5"}
+    # The main file still names its sidecar by the final name.
+    assert (tmp_path / "out.fks").read_text() == "light data -> out.h5"
+
+
+def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
+    target = tmp_path / "out.vtu"
+
+    def broken(filename, mesh, **kwargs):
+        Path(filename).write_text("half a file")
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(fio.meshio, "write", broken)
+    with pytest.raises(MeshWriteError, match="out.vtu: could not write vtu: disk on fire"):
+        write_mesh(target, grid(2, 2))
+    assert files_in(tmp_path) == set()
+    # An existing file is left untouched.
+    target.write_text("previous")
+    with pytest.raises(MeshWriteError):
+        write_mesh(target, grid(2, 2))
+    assert target.read_text() == "previous"
+    assert files_in(tmp_path) == {"out.vtu"}
+
+
+def test_staged_write_is_invisible_until_commit(tmp_path):
+    staged = stage_mesh(tmp_path / "s.vtu", grid(2, 2))
+    assert not (tmp_path / "s.vtu").exists()
+    assert staged.staged_path.exists()
+    staged.commit()
+    assert files_in(tmp_path) == {"s.vtu"}
+    with stage_mesh(tmp_path / "t.vtu", grid(2, 2)):
+        pass  # leaving without commit discards
+    assert files_in(tmp_path) == {"s.vtu"}
+
+
+def test_write_errors(tmp_path):
+    mesh = grid(2, 2)
+    with pytest.raises(MeshWriteError, match="directory .*nodir does not exist"):
+        write_mesh(tmp_path / "nodir" / "a.vtu", mesh)
+    with pytest.raises(MeshWriteError, match="unknown extension '.xyz'"):
+        write_mesh(tmp_path / "a.xyz", mesh)
+    with pytest.raises(MeshWriteError, match="stl format cannot store quad cells"):
+        write_mesh(tmp_path / "a.stl", mesh)
+    with pytest.raises(ValueError, match="must have shape"):
+        write_mesh(tmp_path / "a.vtu", mesh, cell_data={"bad": np.zeros(3)})
+    assert files_in(tmp_path) == set()
+
+
+def test_extra_cell_data(tmp_path):
+    mesh = grid(2, 2)
+    write_mesh(
+        tmp_path / "a.vtu", mesh, cell_data={"error": np.arange(4.0), "flag": np.ones(4, bool)}
+    )
+    raw = meshio.read(tmp_path / "a.vtu")
+    assert np.array_equal(raw.cell_data["error"][0], np.arange(4.0))
+    assert np.array_equal(raw.cell_data["flag"][0], np.ones(4))
+
+
+# ---------------------------------------------------------------------------
+# command line
+# ---------------------------------------------------------------------------
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_version(capsys):
+    code, out, err = run(capsys, "--version")
+    assert code == 0
+    assert out.startswith("fem-adapt ") and err == ""
+
+
+def test_cli_split_edges_file(tmp_path, capsys):
+    src = tagged_grid(tmp_path / "in.vtu")
+    mesh = read_mesh(src)
+    a, b = mesh.facets[:, 0]
+    c, d = mesh.facets[:, 7]
+    edges = tmp_path / "edges.txt"
+    edges.write_text(f"# edges to split\n{a} {b}\n\n{c},{d}   # trailing comment\n")
+    out = tmp_path / "out.vtu"
+    stats = tmp_path / "stats.json"
+    code, stdout, err = run(
+        capsys, "refine", src, "-o", out, "--split-edges", edges, "--stats-json", stats
+    )
+    assert (code, err) == (0, "")
+    assert "faces" in stdout and "solver" in stdout and "written" in stdout
+    data = json.loads(stats.read_text())
+    assert set(STATS_KEYS) <= set(data)
+    assert data["splits"] >= 2 and data["solver"] in ("tjoin", "milp")
+    assert data["objective"] == data["splits"] + data["y"]  # c = 1
+    refined = read_mesh(out)
+    assert refined.t.shape[1] == data["faces"] and refined.p.shape[1] == data["vertices"]
+    validate_refinement(refined, reference=mesh, mandatory_pairs=[[a, b], [c, d]], subdivision=2)
+    assert sorted(refined.boundaries) == ["1", "2"]
+    assert files_in(tmp_path) == {"in.vtu", "edges.txt", "out.vtu", "stats.json"}
+
+
+def test_cli_star_split_where(tmp_path, capsys):
+    out = tmp_path / "star.vtu"
+    code, stdout, err = run(
+        capsys, "refine", STAR, "-o", out, "--split-where", "np.hypot(x, y) < 0.6", "--quiet"
+    )
+    assert (code, stdout, err) == (0, "", "")
+    star = read_mesh(STAR)
+    mid = star.p[:, star.facets].mean(axis=1)
+    split = np.flatnonzero(np.hypot(mid[0], mid[1]) < 0.6)
+    assert split.size
+    refined = read_mesh(out)
+    validate_refinement(refined, reference=star, mandatory_pairs=star.facets[:, split].T)
+    assert list(refined.subdomains) == ["1"]  # material tag inherited
+
+
+@pytest.mark.parametrize(
+    "extra, solver",
+    [([], "tjoin"), (["--naive"], "naive"), (["--solver", "milp", "--time-limit", "30"], "milp")],
+)
+def test_cli_airfoil_split_boundary(tmp_path, capsys, extra, solver):
+    out = tmp_path / "air.su2"
+    stats = tmp_path / "s.json"
+    code, stdout, err = run(
+        capsys,
+        "refine",
+        AIRFOIL,
+        "-o",
+        out,
+        "--split-boundary",
+        "1",
+        "--stats-json",
+        stats,
+        *extra,
+    )
+    assert (code, err) == (0, "")
+    data = json.loads(stats.read_text())
+    assert data["solver"] == solver and data["mandatory"] == 64
+    airfoil = read_mesh(AIRFOIL)
+    refined = read_mesh(out)
+    assert len(refined.boundaries["airfoil"]) == 128
+    validate_refinement(
+        refined,
+        reference=airfoil,
+        mandatory_pairs=airfoil.facets[:, airfoil.boundaries["1"]].T,
+        subdivision=2,
+    )
+
+
+def test_cli_three_and_union_of_options(tmp_path, capsys):
+    src = tagged_grid(tmp_path / "in.vtu")
+    out = tmp_path / "out.vtk"
+    code, _, err = run(
+        capsys,
+        "refine",
+        src,
+        "-o",
+        out,
+        "--split-boundary",
+        "2",
+        "--split-where",
+        "(x < 0.6) & (y == 0)",
+        "--three",
+        "-c",
+        "0.5",
+        "-v",
+    )
+    assert code == 0
+    assert "INFO" in err  # -v logs progress
+    mesh = read_mesh(src)
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    split = np.union1d(mesh.boundaries["2"], np.flatnonzero((mid[0] < 0.6) & (mid[1] == 0)))
+    validate_refinement(
+        read_mesh(out), reference=mesh, mandatory_pairs=mesh.facets[:, split].T, subdivision=3
+    )
+
+
+def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
+    """name -> (refine arguments without -o, expected culprit in the message)."""
+    good = tagged_grid(tmp_path / "good.vtu")
+    p, q = ccw_grid(2, 1)
+    tri = write(tmp_path / "tri.vtu", pad3(p), [("triangle", np.array([[0, 2, 3]]))])
+    mixed = write(
+        tmp_path / "mixed.vtu", pad3(p), [("quad", q[:1]), ("triangle", np.array([[2, 4, 5]]))]
+    )
+    unused = write(tmp_path / "unused.vtu", pad3(np.vstack([p, [9, 9]])), [("quad", q)])
+    dup_q = q.copy()
+    dup_q[1, 0] = 6
+    dup = write(tmp_path / "dup.vtu", pad3(np.vstack([p, p[2]])), [("quad", dup_q)])
+    inv_q = q.copy()
+    inv_q[1] = inv_q[1, ::-1]
+    inverted = write(tmp_path / "inv.vtu", pad3(p), [("quad", inv_q)])
+    nm = non_manifold(tmp_path / "nm.vtu")
+    junk = tmp_path / "junk.vtk"
+    junk.write_text("# vtk DataFile Version 3.0\nnot really\nASCII\nDATASET POLYHEDRA\n")
+    edges = {
+        "range": "0 1\n3 999\n",
+        "not_edge": "# first edge is fine\n0 1\n0 6\n",
+        "malformed": "0 1\n\n1 2 3\n",
+        "negative": "0 -1\n",
+    }
+    files = {}
+    for name, text in edges.items():
+        files[name] = tmp_path / f"{name}.txt"
+        files[name].write_text(text)
+    where = ["--split-where", "x > 0"]
+    return {
+        "missing": ([tmp_path / "missing.vtu", *where], "missing.vtu: no such file"),
+        "garbage": ([files["range"], *where], "unknown extension '.txt'"),
+        "junk": ([junk, *where], "junk.vtk: meshio could not read it as vtk"),
+        "triangles": ([tri, *where], "tri.vtu: no quad cells (found 1 triangle)"),
+        "mixed": ([mixed, *where], "mixed cell types: 1 quad and 1 triangle"),
+        "non_manifold": ([nm, *where], "non-manifold: edge (0, 1) is shared by 3"),
+        "unused": ([unused, *where], "points [6] are used by no cell"),
+        "duplicate": ([dup, *where], "points 2 and 6 are duplicates"),
+        "inverted": ([inverted, *where], "inverted"),
+        "edge_range": ([good, "--split-edges", files["range"]], "range.txt:2: vertex index out"),
+        "not_edge": ([good, "--split-edges", files["not_edge"]], "not_edge.txt:3: vertices [0, 6]"),
+        "malformed": ([good, "--split-edges", files["malformed"]], "malformed.txt:3: expected two"),
+        "negative": ([good, "--split-edges", files["negative"]], "negative.txt:1: expected two"),
+        "no_edges_file": ([good, "--split-edges", tmp_path / "nope.txt"], "nope.txt: no such file"),
+        "empty_s": ([good, "--split-where", "x > 1e9"], "S is empty (--split-where 'x > 1e9'"),
+        "empty_file": ([good, "--split-edges", tmp_path / "good.vtu.empty"], "S is empty"),
+        "no_s": ([good], "at least one of --split-edges, --split-boundary, --split-where"),
+        "unknown_tag": ([good, "--split-boundary", "wall"], "'wall': unknown boundary tag; the"),
+        "bad_expr": ([good, "--split-where", "x >"], "--split-where 'x >': invalid syntax"),
+        "expr_name": ([good, "--split-where", "z > 0"], "name 'z' is not defined"),
+        "expr_type": ([good, "--split-where", "x + 1"], "must give a bool array"),
+        "bad_c": ([good, *where, "-c", "-1"], "argument -c: expected a finite number >= 0"),
+        "bad_solver": ([good, *where, "--solver", "magic"], "argument --solver: invalid choice"),
+        "naive_and_solver": ([good, *where, "--naive", "--solver", "milp"], "not allowed with"),
+        "bad_limit": ([good, *where, "--time-limit", "0"], "argument --time-limit"),
+        "bad_output": (
+            [good, *where, "--stats-json", tmp_path / "no" / "s.json"],
+            "does not exist",
+        ),
+    }
+
+
+CASES = [
+    "missing",
+    "garbage",
+    "junk",
+    "triangles",
+    "mixed",
+    "non_manifold",
+    "unused",
+    "duplicate",
+    "inverted",
+    "edge_range",
+    "not_edge",
+    "malformed",
+    "negative",
+    "no_edges_file",
+    "empty_s",
+    "empty_file",
+    "no_s",
+    "unknown_tag",
+    "bad_expr",
+    "expr_name",
+    "expr_type",
+    "bad_c",
+    "bad_solver",
+    "naive_and_solver",
+    "bad_limit",
+    "bad_output",
+]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_cli_bad_input(tmp_path, capsys, case):
+    (tmp_path / "good.vtu.empty").write_text("# nothing here\n\n")
+    args, culprit = bad_cases(tmp_path)[case]
+    before = files_in(tmp_path)
+    out = tmp_path / "out.vtu"
+    stats = tmp_path / "stats.json"
+    argv = ["refine", args[0], "-o", out, *args[1:]]
+    if "--stats-json" not in argv:
+        argv += ["--stats-json", stats]
+    code, stdout, err = run(capsys, *argv)
+    assert code == 2, err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("fem-adapt: error: ")
+    assert culprit in lines[0]
+    assert stdout == ""
+    # Nothing written: no output, no stats, no temporary leftovers.
+    assert files_in(tmp_path) == before
+
+
+def test_cli_no_command(capsys):
+    code, _, err = run(capsys)
+    assert code == 2
+    assert err.startswith("fem-adapt: error: ") and len(err.splitlines()) == 1
+
+
+def test_cli_failure_keeps_existing_output(tmp_path, capsys):
+    good = tagged_grid(tmp_path / "good.vtu")
+    out = tmp_path / "out.vtu"
+    out.write_text("previous result")
+    code, _, _ = run(capsys, "refine", good, "-o", out, "--split-where", "x > 1e9")
+    assert code == 2
+    assert out.read_text() == "previous result"
+
+
+def test_cli_internal_error(tmp_path, capsys, monkeypatch):
+    import fem_adapt.templates
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("template table corrupted")
+
+    monkeypatch.setattr(fem_adapt.templates, "apply_refinement", boom)
+    good = tagged_grid(tmp_path / "good.vtu")
+    code, _, err = run(capsys, "refine", good, "-o", tmp_path / "o.vtu", "--split-boundary", "1")
+    assert code == 1
+    assert err.splitlines() == ["fem-adapt: internal error: RuntimeError: template table corrupted"]
+    assert not (tmp_path / "o.vtu").exists()
+
+
+def test_cli_invalid_refinement_is_not_written(tmp_path, capsys, monkeypatch):
+    """If validation fails (a template bug), the output is not written."""
+    import fem_adapt.templates
+
+    real = fem_adapt.templates.apply_refinement
+
+    def shifted(mesh, solution, **kwargs):
+        refined = real(mesh, solution, **kwargs)
+        p = refined.mesh.p
+        # Slide a new vertex along the bottom side: area and boundary length are
+        # unchanged, only the midpoint check notices.
+        new_on_bottom = np.flatnonzero((p[1] == 0) & (np.arange(p.shape[1]) >= mesh.p.shape[1]))
+        p[0, new_on_bottom[0]] += 0.1
+        return refined
+
+    monkeypatch.setattr(fem_adapt.templates, "apply_refinement", shifted)
+    good = tagged_grid(tmp_path / "good.vtu")
+    out = tmp_path / "o.vtu"
+    code, _, err = run(capsys, "refine", good, "-o", out, "--split-boundary", "1")
+    assert code == 2
+    assert err.startswith("fem-adapt: error: mandatory edge") and len(err.splitlines()) == 1
+    assert "is not split into 2 equal parts" in err
+    assert not out.exists()
+
+
+def test_cli_stats_commit_failure_removes_the_mesh(tmp_path, capsys, monkeypatch):
+    """Output and stats are all or nothing, even if the last rename fails."""
+    real = fio.StagedWrite.commit
+
+    def commit(self):
+        if self.path.suffix == ".json":
+            self.discard()
+            raise MeshWriteError(f"{self.path}: cannot write: disk full")
+        return real(self)
+
+    monkeypatch.setattr(fio.StagedWrite, "commit", commit)
+    good = tagged_grid(tmp_path / "good.vtu")
+    argv = ["refine", good, "-o", tmp_path / "o.vtu", "--split-boundary", "1"]
+    code, _, err = run(capsys, *argv, "--stats-json", tmp_path / "s.json")
+    assert code == 2
+    assert err.splitlines() == [f"fem-adapt: error: {tmp_path / 's.json'}: cannot write: disk full"]
+    assert files_in(tmp_path) == {"good.vtu"}
+
+
+def gmsh_rectangle(path: Path) -> Path:
+    """A recombined rectangle saved by gmsh itself, with named physical groups."""
+    gmsh = pytest.importorskip("gmsh")
+    gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("rectangle")
+        gmsh.model.occ.addRectangle(0, 0, 0, 2, 1)
+        gmsh.model.occ.synchronize()
+        curves = [c for _, c in gmsh.model.getEntities(1)]
+        gmsh.model.addPhysicalGroup(1, curves[:1], 11, name="inlet")
+        gmsh.model.addPhysicalGroup(1, curves[1:], 12, name="walls")
+        gmsh.model.addPhysicalGroup(2, [1], 5, name="fluid")
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 0.3)
+        gmsh.option.setNumber("Mesh.RecombineAll", 1)
+        gmsh.option.setNumber("Mesh.Algorithm", 8)
+        gmsh.model.mesh.generate(2)
+        gmsh.write(str(path))
+    finally:
+        gmsh.finalize()
+    return path
+
+
+def test_read_gmsh41_file_and_refine_a_named_boundary(tmp_path, capsys):
+    path = gmsh_rectangle(tmp_path / "rect.msh")
+    mesh = read_mesh(path)
+    assert sorted(mesh.boundaries) == ["11", "12", "inlet", "walls"]
+    assert sorted(mesh.subdomains) == ["5", "fluid"]
+    assert len(mesh.subdomains["fluid"]) == mesh.t.shape[1]
+    assert np.array_equal(mesh.boundaries["inlet"], mesh.boundaries["11"])
+    out = tmp_path / "out.msh"
+    code, _, err = run(capsys, "refine", path, "-o", out, "--split-boundary", "inlet")
+    assert (code, err) == (0, "")
+    refined = read_mesh(out)
+    assert len(refined.boundaries["inlet"]) == 2 * len(mesh.boundaries["inlet"])
+    assert sorted(refined.subdomains) == ["5", "fluid"]
+    validate_refinement(
+        refined,
+        reference=mesh,
+        mandatory_pairs=mesh.facets[:, mesh.boundaries["inlet"]].T,
+        subdivision=2,
+    )
