@@ -97,6 +97,7 @@ class _Subgraph:
         n = self.nodes.size
         local = np.full(g.n_nodes, -1, dtype=np.int64)
         local[self.nodes] = np.arange(n)
+        # Markers for the two kinds of free node until edges get their own.
         self.boundary, self.omega = n, n + 1
         v_is_b = g.v == g.boundary_node
         u_in = inside[g.u]
@@ -114,9 +115,18 @@ class _Subgraph:
             [np.flatnonzero(regular), np.flatnonzero(rim_u), np.flatnonzero(rim_v)]
         )
         keep = _dedupe(a, b, g.weight[idx], n + 2)
-        self.a, self.b, self.edge = a[keep], b[keep], idx[keep]
+        a, b, self.edge = a[keep], b[keep], idx[keep]
+        self.kind = np.where(b == self.omega, 2, np.where(b == self.boundary, 1, 0))
+        # Every edge to a free node gets a free node of its own: the optimum is the
+        # same (a path through a free node is two paths ending there) and
+        # fusion-blossom slows down badly on one virtual vertex of huge degree.
+        to_free = np.flatnonzero(self.kind > 0)
+        b = b.copy()
+        b[to_free] = n + np.arange(to_free.size)
+        self.a, self.b = a, b
         self.weight = g.weight[self.edge]
         self.n = n
+        self.n_total = n + to_free.size
 
     def infeasible_faces(self, odd_local: np.ndarray) -> np.ndarray:
         """Faces of components with odd |T| and no free node (cannot be matched)."""
@@ -143,7 +153,7 @@ def _match_fusion(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np.nda
     # Weights are positive (zero-cost edges were contracted) unless rounding hit 0.
     w = np.maximum((2 * q * sub.weight).round(), 2).astype(np.int64)
     edges = list(zip(sub.a.tolist(), sub.b.tolist(), w.tolist(), strict=True))
-    init = fb.SolverInitializer(sub.n + 2, edges, [sub.boundary, sub.omega])
+    init = fb.SolverInitializer(sub.n_total, edges, list(range(sub.n, sub.n_total)))
     solver = fb.SolverSerial(init)
     solver.solve(fb.SyndromePattern(odd_local.tolist()))
     used = np.asarray(solver.subgraph(), dtype=np.int64)
@@ -191,7 +201,8 @@ def solve_tjoin(
         Solve on balls around T with the exactness certificate of the module
         docstring (default); False solves on the whole graph.
     radius : float, optional
-        First ball radius; by default ``2 + 2 * max(c)``.
+        First ball radius; by default ``4 + max(c) / 2``; it doubles until
+        the certificate holds.
 
     Returns
     -------
@@ -232,7 +243,9 @@ def solve_tjoin(
             (np.maximum(g.weight[not_b], 1e-9), (g.u[not_b], g.v[not_b])),
             shape=(g.n_nodes, g.n_nodes),
         ).tocsr()
-        r = radius if radius is not None else 2.0 + 2.0 * float(g.weight.max(initial=1.0))
+        # A pair joined through a y costs about c plus a few splits while escaping
+        # costs the radius twice, so about c / 2 certifies typical instances at once.
+        r = radius if radius is not None else 4.0 + 0.5 * float(g.weight.max(initial=1.0))
     rounds = 0
     while True:
         rounds += 1
@@ -251,7 +264,7 @@ def solve_tjoin(
         if bad_faces.size:
             raise _infeasible(problem, bad_faces)
         used, dual = match(sub, odd_local, q)
-        escaped = bool(np.any(sub.b[used] == sub.omega))
+        escaped = bool(np.any(sub.kind[used] == 2))
         log.debug(
             "tjoin round %d: radius %s, %d of %d nodes, %d odd, omega used: %s",
             rounds,
