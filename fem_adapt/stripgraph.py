@@ -40,6 +40,9 @@ class StripGraph:
         The face of ``u`` (for turn and stop edges, the face they belong to).
     odd : (n_nodes,) bool array
         The set T (the boundary node is never in it: it is free).
+    node_face : (n_nodes,) int array
+        The mesh face each node belongs to (for error messages); ``node // 2``
+        by default.
 
     Faces with a zero penalty have their zero-cost turn (and, for 3-refinement,
     stop) edges contracted: node ``2 f + 1`` is merged into ``2 f`` (or both into
@@ -54,6 +57,13 @@ class StripGraph:
     label: np.ndarray
     face: np.ndarray
     odd: np.ndarray
+    node_face: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.node_face is None:
+            nf = np.arange(self.n_nodes) // 2
+            nf[-1] = -1
+            object.__setattr__(self, "node_face", nf)
 
     @property
     def boundary_node(self) -> int:

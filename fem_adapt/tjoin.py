@@ -31,7 +31,7 @@ from .formulation import RefinementProblem
 from .solution import RefinementSolution, make_solution
 from .stripgraph import StripGraph, strip_graph
 
-__all__ = ["solve_tjoin", "BACKENDS"]
+__all__ = ["solve_tjoin", "min_tjoin", "BACKENDS"]
 
 log = logging.getLogger(__name__)
 
@@ -128,8 +128,8 @@ class _Subgraph:
         self.n = n
         self.n_total = n + to_free.size
 
-    def infeasible_faces(self, odd_local: np.ndarray) -> np.ndarray:
-        """Faces of components with odd |T| and no free node (cannot be matched)."""
+    def unmatchable(self, odd_local: np.ndarray) -> np.ndarray:
+        """Odd nodes in components with odd |T| and no free node (cannot be matched)."""
         n = self.n
         inner = (self.a < n) & (self.b < n)
         graph = coo_matrix(
@@ -144,7 +144,7 @@ class _Subgraph:
         if not bad.any():
             return np.empty(0, dtype=np.int64)
         nodes = odd_local[bad[comp[odd_local]]]
-        return self.nodes[nodes] // 2
+        return self.nodes[nodes]
 
 
 def _match_fusion(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np.ndarray, float]:
@@ -182,6 +182,94 @@ def _match_pymatching(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np
     return used, float(weights[used].sum() / q)
 
 
+def min_tjoin(
+    g: StripGraph,
+    *,
+    backend: str = "fusion-blossom",
+    localize: bool = True,
+    radius: float | None = None,
+) -> tuple[np.ndarray, float, dict]:
+    """Minimum T-join of a strip graph with non-negative weights.
+
+    Returns
+    -------
+    used : (K,) int array
+        Indices into ``g``'s edge arrays of the T-join's edges.
+    value : float
+        Its weight (the matching's dual value, in the units of ``g.weight``).
+    info : dict
+        Rounds, subgraph size, weight scale, and whether the costs were exact.
+
+    Raises
+    ------
+    _Unmatchable
+        Carrying the faces (``g.node_face``) of odd components without a free node.
+    """
+    if backend not in BACKENDS:
+        raise InvalidProblemError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    odd = np.flatnonzero(g.odd)
+    info: dict = {"backend": backend, "graph_nodes": g.n_nodes, "graph_edges": int(g.u.size)}
+    if odd.size == 0:
+        info.update(rounds=0, subgraph_nodes=0, odd_nodes=0, scale=1, exact_costs=True)
+        return np.empty(0, dtype=np.int64), 0.0, info
+    q, exact = _integer_scale(g.weight, float(g.weight.sum()))
+    match = _match_fusion if backend == "fusion-blossom" else _match_pymatching
+    if localize:
+        not_b = g.v != g.boundary_node
+        graph = coo_matrix(
+            (np.maximum(g.weight[not_b], 1e-9), (g.u[not_b], g.v[not_b])),
+            shape=(g.n_nodes, g.n_nodes),
+        ).tocsr()
+        # A pair joined through a y costs about c plus a few splits while escaping
+        # costs the radius twice, so about c / 2 certifies typical instances at once.
+        r = radius if radius is not None else 4.0 + 0.5 * float(g.weight.max(initial=1.0))
+    rounds = 0
+    while True:
+        rounds += 1
+        if localize:
+            dist = dijkstra(graph, directed=False, indices=odd, limit=r, min_only=True)
+            inside = np.isfinite(dist)
+        else:
+            inside = np.ones(g.n_nodes, dtype=bool)
+        inside[g.boundary_node] = False
+        sub = _Subgraph(g, inside)
+        local = np.full(g.n_nodes, -1, dtype=np.int64)
+        local[sub.nodes] = np.arange(sub.n)
+        odd_local = local[odd]
+        bad_nodes = sub.unmatchable(odd_local)
+        if bad_nodes.size:
+            raise _Unmatchable(g.node_face[bad_nodes])
+        used, dual = match(sub, odd_local, q)
+        escaped = bool(np.any(sub.kind[used] == 2))
+        log.debug(
+            "tjoin round %d: radius %s, %d of %d nodes, %d odd, omega used: %s",
+            rounds,
+            r if localize else "inf",
+            sub.n,
+            g.n_nodes - 1,
+            odd.size,
+            escaped,
+        )
+        if not escaped:
+            break
+        if not localize:  # pragma: no cover - the full graph has no omega edges
+            raise SolverError("internal error: omega used on the full graph")
+        r *= 2.0
+    info.update(
+        rounds=rounds,
+        subgraph_nodes=int(sub.n),
+        odd_nodes=int(odd.size),
+        scale=q,
+        exact_costs=exact,
+    )
+    return sub.edge[used], dual, info
+
+
+class _Unmatchable(Exception):
+    def __init__(self, faces: np.ndarray):
+        self.faces = faces
+
+
 def solve_tjoin(
     problem: RefinementProblem,
     *,
@@ -214,8 +302,6 @@ def solve_tjoin(
     InfeasibleRefinementError
         Naming the faces whose parity cannot be repaired.
     """
-    if backend not in BACKENDS:
-        raise InvalidProblemError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if not problem.per_face:
         raise InvalidProblemError(
             "the strip-graph T-join needs per-face costs; per-halfedge costs need solver 'milp' "
@@ -223,72 +309,14 @@ def solve_tjoin(
         )
     start = time.perf_counter()
     g = strip_graph(problem)
-    odd = np.flatnonzero(g.odd)
-    info: dict = {"backend": backend, "graph_nodes": g.n_nodes, "graph_edges": int(g.u.size)}
-    if odd.size == 0:
-        info.update(rounds=0, subgraph_nodes=0, odd_nodes=0)
-        return make_solution(
-            problem,
-            problem.mandatory,
-            solver="tjoin",
-            seconds=time.perf_counter() - start,
-            optimal=True,
-            info=info,
-        )
-    q, exact = _integer_scale(g.weight, float(g.weight.sum()))
-    match = _match_fusion if backend == "fusion-blossom" else _match_pymatching
-    if localize:
-        not_b = g.v != g.boundary_node
-        graph = coo_matrix(
-            (np.maximum(g.weight[not_b], 1e-9), (g.u[not_b], g.v[not_b])),
-            shape=(g.n_nodes, g.n_nodes),
-        ).tocsr()
-        # A pair joined through a y costs about c plus a few splits while escaping
-        # costs the radius twice, so about c / 2 certifies typical instances at once.
-        r = radius if radius is not None else 4.0 + 0.5 * float(g.weight.max(initial=1.0))
-    rounds = 0
-    while True:
-        rounds += 1
-        if localize:
-            dist = dijkstra(graph, directed=False, indices=odd, limit=r, min_only=True)
-            inside = np.isfinite(dist)
-            inside[g.boundary_node] = False
-        else:
-            inside = np.ones(g.n_nodes, dtype=bool)
-            inside[g.boundary_node] = False
-        sub = _Subgraph(g, inside)
-        local = np.full(g.n_nodes, -1, dtype=np.int64)
-        local[sub.nodes] = np.arange(sub.n)
-        odd_local = local[odd]
-        bad_faces = sub.infeasible_faces(odd_local)
-        if bad_faces.size:
-            raise _infeasible(problem, bad_faces)
-        used, dual = match(sub, odd_local, q)
-        escaped = bool(np.any(sub.kind[used] == 2))
-        log.debug(
-            "tjoin round %d: radius %s, %d of %d nodes, %d odd, omega used: %s",
-            rounds,
-            r if localize else "inf",
-            sub.n,
-            g.n_nodes - 1,
-            odd.size,
-            escaped,
-        )
-        if not escaped:
-            break
-        if not localize:  # pragma: no cover - the full graph has no omega edges
-            raise SolverError("internal error: omega used on the full graph")
-        r *= 2.0
-    labels = g.label[sub.edge[used]]
+    try:
+        used, dual, info = min_tjoin(g, backend=backend, localize=localize, radius=radius)
+    except _Unmatchable as err:
+        raise _infeasible(problem, err.faces) from None
+    labels = g.label[used]
     split = problem.mandatory.copy()
     split[labels[labels >= 0]] = True
-    info.update(
-        rounds=rounds,
-        subgraph_nodes=int(sub.n),
-        odd_nodes=int(odd.size),
-        scale=q,
-        exact_costs=exact,
-    )
+    exact = info["exact_costs"]
     solution = make_solution(
         problem,
         split,
