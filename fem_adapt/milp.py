@@ -16,7 +16,65 @@ from .errors import InfeasibleRefinementError, SolverError
 from .formulation import RefinementProblem
 from .solution import RefinementSolution, make_solution
 
-__all__ = ["solve_milp"]
+__all__ = ["solve_milp", "RowBuilder"]
+
+
+class RowBuilder:
+    """Sparse constraint rows of the paper's face constraints, vectorized per face.
+
+    Variable index arrays have one column per face; ``-1`` stands for a constant
+    zero (an edge known to stay unsplit).
+    """
+
+    def __init__(self):
+        self.rows: list[np.ndarray] = []
+        self.cols: list[np.ndarray] = []
+        self.vals: list[np.ndarray] = []
+        self.lo: list[np.ndarray] = []
+        self.hi: list[np.ndarray] = []
+        self.n = 0
+
+    def add(self, terms: list[tuple[np.ndarray, float]], lo: float, hi: float) -> None:
+        """One row per face: ``lo <= sum coef * x[idx] <= hi`` (idx -1 terms dropped)."""
+        k = len(terms[0][0])
+        r = self.n + np.arange(k)
+        for idx, coef in terms:
+            idx = np.asarray(idx)
+            keep = idx >= 0
+            self.rows.append(r[keep])
+            self.cols.append(idx[keep])
+            self.vals.append(np.full(int(keep.sum()), float(coef)))
+        self.lo.append(np.full(k, lo))
+        self.hi.append(np.full(k, hi))
+        self.n += k
+
+    def indicators(self, s_idx: np.ndarray, t_idx: np.ndarray) -> None:
+        """Eq. 4 for every halfedge k: ``2 t_k - s_k - s_k+1 + s_k+2 + s_k+3 >= 0``."""
+        for k in range(4):
+            self.add(
+                [
+                    (t_idx[k], 2.0),
+                    (s_idx[k], -1.0),
+                    (s_idx[(k + 1) % 4], -1.0),
+                    (s_idx[(k + 2) % 4], 1.0),
+                    (s_idx[(k + 3) % 4], 1.0),
+                ],
+                0.0,
+                np.inf,
+            )
+
+    def parity(self, s_idx: np.ndarray, ab_idx: np.ndarray) -> None:
+        """Eq. 3: ``s_0 + s_1 + s_2 + s_3 - 2 a - 4 b = 0``."""
+        self.add(
+            [(s_idx[k], 1.0) for k in range(4)] + [(ab_idx[0], -2.0), (ab_idx[1], -4.0)], 0.0, 0.0
+        )
+
+    def constraint(self, n_var: int) -> LinearConstraint:
+        a = coo_matrix(
+            (np.concatenate(self.vals), (np.concatenate(self.rows), np.concatenate(self.cols))),
+            shape=(self.n, n_var),
+        ).tocsr()
+        return LinearConstraint(a, np.concatenate(self.lo), np.concatenate(self.hi))
 
 
 def solve_milp(
@@ -61,36 +119,15 @@ def solve_milp(
     ub[:n_e] = ~problem.forbidden
     ub[off_t:off_a] = np.broadcast_to(problem.allow_y, (4, m)).ravel()
 
+    rows = RowBuilder()
     faces = np.arange(m)
-    rows, cols, vals = [], [], []
-    # Eq. 4: 2 t_h - s_k - s_{k+1} + s_{k+2} + s_{k+3} >= 0, row k * m + f.
-    for k in range(4):
-        r = k * m + faces
-        rows += [r] * 5
-        cols += [off_t + k * m + faces, fe[k], fe[(k + 1) % 4], fe[(k + 2) % 4], fe[(k + 3) % 4]]
-        vals += [np.full(m, 2.0), -np.ones(m), -np.ones(m), np.ones(m), np.ones(m)]
-    n_rows = 4 * m
-    lo = [np.zeros(4 * m)]
-    hi = [np.full(4 * m, np.inf)]
+    t_idx = off_t + np.arange(4)[:, None] * m + faces
+    rows.indicators(fe, t_idx)
     if simple:
-        # Eq. 3: s_0 + s_1 + s_2 + s_3 - 2 a_f - 4 b_f = 0.
-        r = n_rows + faces
-        for k in range(4):
-            rows.append(r)
-            cols.append(fe[k])
-            vals.append(np.ones(m))
-        rows += [r, r]
-        cols += [off_a + faces, off_a + m + faces]
-        vals += [np.full(m, -2.0), np.full(m, -4.0)]
-        n_rows += m
-        lo.append(np.zeros(m))
-        hi.append(np.zeros(m))
-    a = coo_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_rows, n_var)
-    ).tocsr()
+        rows.parity(fe, np.vstack([off_a + faces, off_a + m + faces]))
     res = milp(
         cost,
-        constraints=LinearConstraint(a, np.concatenate(lo), np.concatenate(hi)),
+        constraints=rows.constraint(n_var),
         integrality=np.ones(n_var),
         bounds=Bounds(lb, ub),
         options={"time_limit": float(time_limit), "mip_rel_gap": mip_rel_gap, "disp": False},

@@ -1,0 +1,956 @@
+"""Stable refinement over many rounds (paper section 5, Problem 13).
+
+A *y-region* is the three quads of an earlier 1-to-3 split of a parent quad P::
+
+        v3 ----------- v2          A = (v1, m1, c, m0)   the corner square
+        |  \\     B     |          B = (m1, v2, v3, c)
+        |    \\         m1         C = (m0, c, v3, v0)
+        |  C   c ----- |
+        |      |   A   |          long edges (v2, v3), (v3, v0): unsplit sides of P
+        v0 --- m0 ---- v1         short edges: the halves of P's split sides
+
+(in P's orientation; v1 is the corner between the split sides, v3 the corner
+opposite it). The stable rules give every region two states: *frozen* (none of
+its nine edges split) or *opened* (both long edges split; the region becomes
+P's regular 2 x 2 grid G0..G3, refined further like any four quads, with the
+halves of the long edges unsplit)::
+
+        G0 = (v0, m0, c, L2)   G1 = (v1, m1, c, m0)
+        G2 = (v2, L1, c, m1)   G3 = (v3, L2, c, L1)     L1, L2: long-edge midpoints
+
+Cost of an opened region: its two long-edge splits, plus the splits and
+y-configurations of G0..G3, minus the penalty c of the singularity it removes.
+The grid's two new inner edges (c, L1) and (c, L2) are split together (parity of
+G3) and cost 2. Where a y-configuration may go is restricted to parametric
+squares (paper Eqs. 11-12).
+
+Solvers: :func:`solve_stable_milp` (the binary program, HiGHS) and
+:func:`solve_stable_tjoin` (exact: the T-join relaxation of the design note with
+branching on regions).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import Bounds, milp
+
+from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError, _preview
+from .formulation import RefinementProblem, formulate, indicators
+from .milp import RowBuilder
+from .stripgraph import TURN, StripGraph
+from .tjoin import _Unmatchable, min_tjoin
+from .topology import QuadTopology
+
+__all__ = [
+    "YRegions",
+    "StableProblem",
+    "StableSolution",
+    "find_regions",
+    "regions_from_labels",
+    "parametric_squares",
+    "formulate_stable",
+    "evaluate_stable",
+    "solve_stable",
+    "solve_stable_milp",
+    "solve_stable_tjoin",
+    "compensation_costs",
+]
+
+log = logging.getLogger(__name__)
+
+# Slots of a region's edges, (R, 9) arrays.
+LONG1, LONG2, S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1, DIAG = range(9)
+X, ZERO = 9, 10
+REGION_EDGE_NAMES = (
+    "long (v2, v3)",
+    "long (v3, v0)",
+    "short (v0, m0)",
+    "short (m0, v1)",
+    "short (v1, m1)",
+    "short (m1, v2)",
+    "inner (c, m0)",
+    "inner (c, m1)",
+    "diagonal (c, v3)",
+)
+# Vertex roles, (R, 7) arrays.
+V0, V1, V2, V3, M0, M1, C = range(7)
+_EDGE_VERTS = np.array(
+    [[V2, V3], [V3, V0], [V0, M0], [M0, V1], [V1, M1], [M1, V2], [C, M0], [C, M1], [C, V3]]
+)
+# The 2 x 2 grid: corner roles (L1 = 7, L2 = 8) and the slot of each local edge.
+L1, L2 = 7, 8
+GRID_CORNERS = np.array([[V0, M0, C, L2], [V1, M1, C, M0], [V2, L1, C, M1], [V3, L2, C, L1]])
+GRID_SLOTS = np.array(
+    [
+        [S_V0M0, I_CM0, X, ZERO],
+        [S_V1M1, I_CM1, I_CM0, S_M0V1],
+        [ZERO, X, I_CM1, S_M1V2],
+        [ZERO, X, X, ZERO],
+    ]
+)
+# Region face that holds each grid cell (G3 straddles B and C; B is its parent).
+GRID_PARENT_ROLE = np.array([2, 0, 1, 1])  # index into faces (A, B, C)
+FROZEN, FREE, OPEN = 0, 1, 2
+
+
+@dataclass(frozen=True, eq=False)
+class YRegions:
+    """The y-regions of a mesh.
+
+    Attributes
+    ----------
+    faces : (R, 3) int array
+        Faces A (corner square), B, C of each region.
+    vertices : (R, 7) int array
+        Vertices v0, v1, v2, v3, m0, m1, c (see the module docstring).
+    """
+
+    faces: np.ndarray
+    vertices: np.ndarray
+
+    @property
+    def n_regions(self) -> int:
+        return int(self.faces.shape[0])
+
+    @classmethod
+    def empty(cls) -> YRegions:
+        return cls(np.zeros((0, 3), dtype=np.int64), np.zeros((0, 7), dtype=np.int64))
+
+    def edges(self, topo: QuadTopology) -> np.ndarray:
+        """Edge ids of the nine region edges, (R, 9), in the order of the slots."""
+        if self.n_regions == 0:
+            return np.zeros((0, 9), dtype=np.int64)
+        pairs = self.vertices[:, _EDGE_VERTS]  # (R, 9, 2)
+        return topo.edge_ids(pairs.reshape(-1, 2)).reshape(-1, 9)
+
+    def face_role(self, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per face: region id (-1 outside regions) and role 0/1/2 (A/B/C)."""
+        region = np.full(n_faces, -1, dtype=np.int64)
+        role = np.full(n_faces, -1, dtype=np.int8)
+        region[self.faces.ravel()] = np.repeat(np.arange(self.n_regions), 3)
+        role[self.faces.ravel()] = np.tile(np.arange(3), self.n_regions)
+        return region, role
+
+
+def parametric_squares(param: np.ndarray, rtol: float = 1e-9) -> np.ndarray:
+    """Faces whose four sides have equal length in the parametric domain (Eq. 11).
+
+    Parameters
+    ----------
+    param : (2, 4, M) float array
+        Corners in the parametric square of the origin quad.
+    """
+    side = np.linalg.norm(np.roll(param, -1, axis=1) - param, axis=0)  # (4, M)
+    return np.ptp(side, axis=0) <= rtol * side.max(axis=0)
+
+
+def _roles(t: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Vertex roles of regions given faces (A, X, Y) in any order of X and Y."""
+    r = faces.shape[0]
+    ta, tx, ty = (t[:, faces[:, j]].T for j in range(3))  # (R, 4) each
+    in_x = (ta[:, :, None] == tx[:, None, :]).any(axis=2)
+    in_y = (ta[:, :, None] == ty[:, None, :]).any(axis=2)
+    rows = np.arange(r)
+
+    def pick(mask, values, what):
+        if not np.all(mask.sum(axis=1) == 1):
+            bad = faces[np.flatnonzero(mask.sum(axis=1) != 1)[0]]
+            raise InvalidProblemError(
+                f"faces {bad.tolist()} do not form a y-region (cannot find its {what})"
+            )
+        return values[rows, np.argmax(mask, axis=1)]
+
+    c = pick(in_x & in_y, ta, "centre")
+    pos_v1 = np.argmax(~in_x & ~in_y, axis=1)
+    v1 = pick(~in_x & ~in_y, ta, "split corner")
+    # In A's own (mesh) orientation: v1 -> m1 -> c -> m0, whichever way cells turn.
+    m1 = ta[rows, (pos_v1 + 1) % 4]
+    m0 = ta[rows, (pos_v1 + 3) % 4]
+    xb = (tx == m1[:, None]).any(axis=1)
+    tb = np.where(xb[:, None], tx, ty)
+    tc = np.where(xb[:, None], ty, tx)
+    b_in_c = (tb[:, :, None] == tc[:, None, :]).any(axis=2)
+    v3 = pick(b_in_c & (tb != c[:, None]), tb, "opposite corner")
+    v2 = pick((tb != m1[:, None]) & (tb != c[:, None]) & (tb != v3[:, None]), tb, "corner v2")
+    v0 = pick((tc != m0[:, None]) & (tc != c[:, None]) & (tc != v3[:, None]), tc, "corner v0")
+    return np.stack([v0, v1, v2, v3, m0, m1, c], axis=1), xb
+
+
+def find_regions(t: np.ndarray, faces: np.ndarray) -> YRegions:
+    """Regions from their faces, (R, 3) with the corner square A first.
+
+    The order of the other two does not matter; it is fixed to (B, C) here.
+    """
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if faces.shape[0] == 0:
+        return YRegions.empty()
+    verts, xb = _roles(np.asarray(t), faces)
+    ordered = np.where(xb[:, None], faces, faces[:, [0, 2, 1]])
+    return YRegions(faces=ordered, vertices=verts)
+
+
+def regions_from_labels(t: np.ndarray, param: np.ndarray, label: np.ndarray) -> YRegions:
+    """Regions from a per-face region label (``-1`` outside), A found as the parametric square.
+
+    Parameters
+    ----------
+    t : (4, M) int array
+    param : (2, 4, M) float array
+        Parametric corners (history), to tell the corner square A.
+    label : (M,) int array
+        Faces with the same label >= 0 form one region (exactly three each).
+    """
+    label = np.asarray(label)
+    faces = np.flatnonzero(label >= 0)
+    if faces.size == 0:
+        return YRegions.empty()
+    order = faces[np.argsort(label[faces], kind="stable")]
+    if order.size % 3 or not np.all(label[order].reshape(-1, 3) == label[order[::3], None]):
+        raise InvalidProblemError("y-region labels must come in groups of exactly three faces")
+    groups = order.reshape(-1, 3)
+    square = parametric_squares(param[:, :, groups.ravel()]).reshape(-1, 3)
+    if not np.all(square.sum(axis=1) >= 1):
+        bad = groups[np.flatnonzero(square.sum(axis=1) == 0)[0]]
+        raise InvalidProblemError(f"y-region {bad.tolist()} has no parametric-square corner face")
+    first = np.argmax(square, axis=1)
+    rows = np.arange(groups.shape[0])[:, None]
+    perm = (first[:, None] + np.arange(3)) % 3
+    return find_regions(t, groups[rows, perm])
+
+
+@dataclass(frozen=True, eq=False)
+class StableProblem:
+    """A refinement problem with y-regions under the stable rules (Problem 13).
+
+    Attributes
+    ----------
+    base : RefinementProblem
+        On the current mesh: region faces and non-square faces allow no y, region
+        diagonals are forbidden (they vanish when a region opens).
+    regions : YRegions
+    region_edges : (R, 9) int array
+    region_cost : (R,) float array
+        Penalty of a y in the region's grid cells, and credit for removing it.
+    grid_allow_y : (R, 4) bool array
+        Whether G0..G3 are parametric squares where a y may go.
+    state : (R,) int array
+        ``FROZEN`` / ``FREE`` / ``OPEN`` (0/1/2): forced by the constraints or free.
+    """
+
+    base: RefinementProblem
+    regions: YRegions
+    region_edges: np.ndarray
+    region_cost: np.ndarray
+    grid_allow_y: np.ndarray
+    state: np.ndarray
+
+    @property
+    def topology(self) -> QuadTopology:
+        return self.base.topology
+
+    @property
+    def n_regions(self) -> int:
+        return self.regions.n_regions
+
+
+def _grid_param(param: np.ndarray, regions: YRegions, t: np.ndarray) -> np.ndarray:
+    """Parametric corners of the grid cells, (2, 4, 4 R) in order (region, G0..G3)."""
+    r = regions.n_regions
+    role_param = np.empty((2, r, 9))
+    for j in range(3):
+        f = regions.faces[:, j]
+        tf = t[:, f]  # (4, R)
+        for role in range(7):
+            hit = tf == regions.vertices[:, role]
+            has = hit.any(axis=0)
+            k = np.argmax(hit, axis=0)
+            val = param[:, k, f]
+            role_param[:, has, role] = val[:, has]
+    role_param[:, :, L1] = 0.5 * (role_param[:, :, V2] + role_param[:, :, V3])
+    role_param[:, :, L2] = 0.5 * (role_param[:, :, V3] + role_param[:, :, V0])
+    g = role_param[:, :, GRID_CORNERS]  # (2, R, 4, 4)
+    return g.transpose(0, 3, 1, 2).reshape(2, 4, 4 * r)
+
+
+def formulate_stable(
+    mesh,
+    split,
+    *,
+    c: float | np.ndarray = 1.0,
+    forbid=None,
+    no_y=None,
+    history=None,
+    regions: YRegions | None = None,
+) -> StableProblem:
+    """Build a stable problem (Problem 13) on a mesh with refinement history.
+
+    Parameters
+    ----------
+    mesh : MeshQuad1, (p, t) or QuadTopology
+    split, c, forbid, no_y
+        As in :func:`~fem_adapt.formulation.formulate` (costs per face here).
+    history : MeshHistory, optional
+        Parametric corners of the faces; None means ``mesh`` is the original.
+    regions : YRegions, optional
+        The y-regions of ``mesh`` (see :func:`apply_stable`); None means none.
+
+    Raises
+    ------
+    InfeasibleRefinementError
+        A region that must both open (a mandatory edge in it) and stay frozen (a
+        forbidden long edge).
+    """
+    from .formulation import as_topology
+
+    topo = as_topology(mesh)
+    m = topo.n_faces
+    regions = regions if regions is not None else YRegions.empty()
+    if regions.n_regions and (regions.faces.max() >= m or regions.faces.min() < 0):
+        raise InvalidProblemError(f"region faces out of range 0..{m - 1}")
+    c_arr = np.asarray(c, dtype=np.float64)
+    if c_arr.ndim == 2:
+        raise InvalidProblemError("the stable formulation takes constant or per-face costs")
+    c_face = np.broadcast_to(c_arr, (m,)).astype(np.float64)
+    param = history.param if history is not None else None
+    redges = regions.edges(topo)
+    # A mandatory diagonal means the region must be refined there: open it instead.
+    probe = formulate(topo, split, c=c_face, forbid=forbid)
+    mandatory = probe.mandatory.copy()
+    forbidden = probe.forbidden.copy()
+    state = np.full(regions.n_regions, FREE, dtype=np.int64)
+    if regions.n_regions:
+        diag = redges[:, DIAG]
+        state[mandatory[redges].any(axis=1)] = OPEN
+        mandatory[diag] = False
+        if forbidden[redges[:, [LONG1, LONG2]]].any(axis=1).any():
+            must_freeze = forbidden[redges[:, [LONG1, LONG2]]].any(axis=1)
+            clash = must_freeze & (state == OPEN)
+            if clash.any():
+                bad = np.flatnonzero(clash)
+                raise InfeasibleRefinementError(
+                    "y-regions must open (a mandatory edge lies in them) but a long edge "
+                    "is forbidden",
+                    faces=regions.faces[bad].ravel(),
+                    edges=redges[bad][:, [LONG1, LONG2]].ravel(),
+                )
+            state[must_freeze] = FROZEN
+        forbidden[diag] = True
+    if not mandatory.any() and not (state == OPEN).any():
+        raise InvalidProblemError("the mandatory set S is empty: nothing to refine")
+    no_y_mask = np.zeros(m, dtype=bool)
+    if no_y is not None:
+        arr = np.asarray(no_y)
+        if arr.dtype == bool:
+            no_y_mask |= arr
+        else:
+            no_y_mask[arr.astype(np.int64)] = True
+    user_no_y = no_y_mask.copy()
+    region_of, _ = regions.face_role(m)
+    no_y_mask |= region_of >= 0
+    if param is not None:
+        no_y_mask |= ~parametric_squares(param)
+    base = RefinementProblem(
+        topology=topo,
+        mandatory=mandatory,
+        forbidden=forbidden,
+        y_costs=np.broadcast_to(c_face, (4, m)).copy(),
+        allow_y=~no_y_mask,
+        scheme="simple",
+    )
+    if regions.n_regions:
+        gp = _grid_param(param if param is not None else _unit_param(m), regions, topo.t)
+        grid_allow = parametric_squares(gp).reshape(-1, 4)
+        grid_allow &= ~user_no_y[regions.faces[:, 0]][:, None]
+        region_cost = c_face[regions.faces[:, 0]]
+    else:
+        grid_allow = np.zeros((0, 4), dtype=bool)
+        region_cost = np.zeros(0)
+    return StableProblem(
+        base=base,
+        regions=regions,
+        region_edges=redges,
+        region_cost=region_cost,
+        grid_allow_y=grid_allow,
+        state=state,
+    )
+
+
+def _unit_param(m: int) -> np.ndarray:
+    unit = np.array([[0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
+    return np.broadcast_to(unit[:, :, None], (2, 4, m))
+
+
+@dataclass(frozen=True, eq=False)
+class StableSolution:
+    """A stable refinement.
+
+    Attributes
+    ----------
+    problem : StableProblem
+    split : (E,) bool array
+        Current edges to split (long edges of opened regions included).
+    opened : (R,) bool array
+    grid_x : (R,) bool array
+        Whether the grid's new inner edges (c, L1), (c, L2) are split.
+    objective, bound : float
+    n_y : int
+        y-configurations inserted (outside regions and in opened grids).
+    solver : str
+    seconds : float
+    optimal : bool
+    nodes : int
+        Branch-and-bound nodes (T-join solves) or MIP nodes.
+    info : dict
+    """
+
+    problem: StableProblem
+    split: np.ndarray
+    opened: np.ndarray
+    grid_x: np.ndarray
+    objective: float
+    bound: float
+    n_y: int
+    solver: str
+    seconds: float
+    optimal: bool
+    nodes: int = 0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n_splits(self) -> int:
+        return int(self.split.sum()) + 2 * int(self.grid_x.sum())
+
+    @property
+    def gap(self) -> float:
+        return (self.objective - self.bound) / max(abs(self.objective), 1.0)
+
+    def summary(self) -> dict:
+        return {
+            "solver": self.solver,
+            "splits": self.n_splits,
+            "y": self.n_y,
+            "objective": self.objective,
+            "bound": self.bound,
+            "gap": self.gap,
+            "optimal": self.optimal,
+            "seconds": self.seconds,
+            "nodes": self.nodes,
+            "opened": int(self.opened.sum()),
+            "regions": int(self.opened.size),
+        }
+
+
+def _grid_bits(problem: StableProblem, split: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Split bits of the grid cells' local edges, (R, 4, 4)."""
+    r = problem.n_regions
+    vals = np.zeros((r, 11), dtype=np.int8)
+    vals[:, :9] = split[problem.region_edges]
+    vals[:, X] = x
+    return vals[:, GRID_SLOTS]
+
+
+def evaluate_stable(
+    problem: StableProblem, split: np.ndarray, opened: np.ndarray, x: np.ndarray
+) -> tuple[float, int]:
+    """Objective and y count of a stable refinement; raises if it breaks a rule."""
+    base = problem.base
+    topo = base.topology
+    split = np.asarray(split, dtype=bool)
+    opened = np.asarray(opened, dtype=bool)
+    x = np.asarray(x, dtype=bool)
+    if (base.mandatory & ~split).any() or (base.forbidden & split).any():
+        raise InvalidProblemError("stable solution breaks a mandatory or forbidden edge")
+    region_of, _ = problem.regions.face_role(topo.n_faces)
+    outside = region_of < 0
+    s = split[topo.face_edges]
+    if (s[:, outside].sum(axis=0) % 2).any():
+        raise InvalidProblemError("stable solution has a face with odd splits")
+    ind = indicators(topo, split)
+    ind[:, ~outside] = False
+    if (ind.any(axis=0) & ~base.allow_y).any():
+        raise InvalidProblemError("stable solution puts a y where none may go")
+    objective = float(split.sum()) + float((ind * base.y_costs).sum())
+    n_y = int(ind.sum())
+    if problem.n_regions:
+        re = split[problem.region_edges]
+        frozen = ~opened
+        if re[frozen].any() or x[frozen].any():
+            raise InvalidProblemError("a frozen y-region has split edges")
+        if not re[opened][:, [LONG1, LONG2]].all() or problem.state[opened].min(initial=2) == 0:
+            raise InvalidProblemError("an opened y-region must split both long edges")
+        if (problem.state == OPEN).any() and not opened[problem.state == OPEN].all():
+            raise InvalidProblemError("a y-region forced open stayed frozen")
+        bits = _grid_bits(problem, split, x)[opened]  # (R', 4, 4)
+        if (bits.sum(axis=2) % 2).any():
+            raise InvalidProblemError("an opened y-region's grid has a cell with odd splits")
+        val = bits + np.roll(bits, -1, 2) - np.roll(bits, -2, 2) - np.roll(bits, -3, 2)
+        gind = val > 0
+        if (gind.any(axis=2) & ~problem.grid_allow_y[opened]).any():
+            raise InvalidProblemError("a y in a grid cell that is not a parametric square")
+        cr = problem.region_cost[opened]
+        objective += 2 * float(x[opened].sum()) + float((gind.sum(axis=(1, 2)) * cr).sum())
+        objective -= float(cr.sum())
+        n_y += int(gind.sum())
+    return objective, n_y
+
+
+def _make(problem, split, opened, x, *, solver, seconds, optimal, bound, nodes, info):
+    objective, n_y = evaluate_stable(problem, split, opened, x)
+    for a in (split, opened, x):
+        a.setflags(write=False)
+    return StableSolution(
+        problem=problem,
+        split=split,
+        opened=opened,
+        grid_x=x,
+        objective=objective,
+        bound=min(bound, objective),
+        n_y=n_y,
+        solver=solver,
+        seconds=seconds,
+        optimal=optimal,
+        nodes=nodes,
+        info=info,
+    )
+
+
+# ---------------------------------------------------------------------------
+# The binary program (reference)
+# ---------------------------------------------------------------------------
+
+
+def solve_stable_milp(problem: StableProblem, *, time_limit: float = 60.0) -> StableSolution:
+    """Solve Problem 13 with HiGHS: exact, for reference.
+
+    Variables: ``s_e``, ``t_h`` and parity pairs of the faces outside regions; per
+    region ``o`` (opened), ``x`` (grid inner edges), the grid cells' ``t`` and
+    parity pairs.
+    """
+    start = time.perf_counter()
+    base = problem.base
+    topo = base.topology
+    e_n, m, r = topo.n_edges, topo.n_faces, problem.n_regions
+    region_of, _ = problem.regions.face_role(m)
+    outside = np.flatnonzero(region_of < 0)
+    mo = outside.size
+    off_t = e_n
+    off_ab = off_t + 4 * mo
+    off_o = off_ab + 2 * mo
+    off_x = off_o + r
+    off_gt = off_x + r
+    off_gab = off_gt + 16 * r
+    n_var = off_gab + 8 * r
+
+    cost = np.zeros(n_var)
+    cost[:e_n] = 1.0
+    cost[off_t:off_ab] = base.y_costs[:, outside].ravel()
+    cost[off_o:off_x] = -problem.region_cost
+    cost[off_x:off_gt] = 2.0
+    cost[off_gt:off_gab] = np.repeat(problem.region_cost, 16)
+    lb = np.zeros(n_var)
+    ub = np.ones(n_var)
+    lb[:e_n] = base.mandatory
+    ub[:e_n] = ~base.forbidden
+    ub[off_t:off_ab] = np.broadcast_to(base.allow_y[outside], (4, mo)).ravel()
+    lb[off_o:off_x] = problem.state == OPEN
+    ub[off_o:off_x] = problem.state != FROZEN
+    ub[off_gt:off_gab] = np.repeat(problem.grid_allow_y, 4, axis=1).ravel()
+
+    rows = RowBuilder()
+    fe = topo.face_edges[:, outside]
+    t_idx = off_t + np.arange(4)[:, None] * mo + np.arange(mo)
+    rows.indicators(fe, t_idx)
+    rows.parity(fe, np.vstack([off_ab + np.arange(mo), off_ab + mo + np.arange(mo)]))
+    if r:
+        ridx = np.arange(r)
+        o = off_o + ridx
+        x = off_x + ridx
+        re = problem.region_edges
+        for slot in (LONG1, LONG2):
+            rows.add([(re[:, slot], 1.0), (o, -1.0)], 0.0, 0.0)
+        for slot in (S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1):
+            rows.add([(re[:, slot], 1.0), (o, -1.0)], -np.inf, 0.0)
+        rows.add([(x, 1.0), (o, -1.0)], -np.inf, 0.0)
+        slot_var = np.concatenate([re, x[:, None], np.full((r, 1), -1)], axis=1)  # (R, 11)
+        for j in range(4):
+            s_idx = slot_var[:, GRID_SLOTS[j]].T  # (4, R)
+            gt = off_gt + ridx * 16 + j * 4
+            rows.indicators(s_idx, gt + np.arange(4)[:, None])
+            gab = off_gab + ridx * 8 + j * 2
+            rows.parity(s_idx, np.vstack([gab, gab + 1]))
+    res = milp(
+        cost,
+        constraints=rows.constraint(n_var),
+        integrality=np.ones(n_var),
+        bounds=Bounds(lb, ub),
+        options={"time_limit": float(time_limit), "mip_rel_gap": 0.0, "disp": False},
+    )
+    seconds = time.perf_counter() - start
+    if res.status == 2:
+        raise InfeasibleRefinementError("HiGHS proved the stable problem infeasible")
+    if res.x is None:
+        raise SolverError(f"HiGHS found no stable refinement within {time_limit} s")
+    xv = res.x > 0.5
+    bound = getattr(res, "mip_dual_bound", None)
+    optimal = res.status == 0
+    if bound is None or not np.isfinite(bound):
+        bound = res.fun if optimal else -np.inf
+    return _make(
+        problem,
+        xv[:e_n].copy(),
+        xv[off_o:off_x].copy(),
+        xv[off_x:off_gt].copy(),
+        solver="milp",
+        seconds=seconds,
+        optimal=optimal,
+        bound=float(bound),
+        nodes=int(getattr(res, "mip_node_count", 0) or 0),
+        info={"status": int(res.status), "message": str(res.message)},
+    )
+
+
+# ---------------------------------------------------------------------------
+# T-join relaxation with branching on regions
+# ---------------------------------------------------------------------------
+
+LABEL_X = -3
+LABEL_LAMBDA = -4
+
+
+def _stable_graph(
+    problem: StableProblem, state: np.ndarray
+) -> tuple[StripGraph, np.ndarray, float]:
+    """Strip graph of the relaxation for region states ``state`` (FROZEN/FREE/OPEN).
+
+    Returns the graph, the region of each graph edge (-1 outside regions) and the
+    constant to add to the T-join weight (``|S|`` minus the credits of the
+    negative lambda edges, which are chosen by default and flipped).
+    """
+    base = problem.base
+    topo = base.topology
+    m, r = topo.n_faces, problem.n_regions
+    b_node = 2 * m
+    n_nodes = 2 * m + 1 + 10 * r
+    rbase = 2 * m + 1 + 10 * np.arange(r)
+    mandatory = base.mandatory.copy()
+    forbidden = base.forbidden.copy()
+    re = problem.region_edges
+    open_ = state == OPEN
+    frozen = state == FROZEN
+    if r:
+        mandatory[re[open_][:, [LONG1, LONG2]].ravel()] = True
+        forbidden[re[frozen].ravel()] = True
+    f0, f1 = topo.edge_faces
+    k0, k1 = topo.edge_local
+    node0 = 2 * f0 + k0 % 2
+    node1 = np.where(f1 >= 0, 2 * f1 + k1 % 2, b_node)
+    edge_region = np.full(topo.n_edges, -1, dtype=np.int64)
+    if r:
+        # Redirect the sides of region edges from A, B, C to the grid / lambda nodes.
+        region_of, _ = problem.regions.face_role(m)
+        targets = {
+            LONG1: (8,),
+            LONG2: (9,),
+            S_V0M0: (0,),
+            S_M0V1: (3,),
+            S_V1M1: (2,),
+            S_M1V2: (5,),
+            I_CM0: (1, 2),
+            I_CM1: (3, 4),
+        }
+        for slot, offs in targets.items():
+            e = re[:, slot]
+            edge_region[e] = np.arange(r)
+            if len(offs) == 2:
+                node0[e] = rbase + offs[0]
+                node1[e] = rbase + offs[1]
+                continue
+            # Only this region's side: an edge may border two regions.
+            side0_in = region_of[f0[e]] == np.arange(r)
+            node_r = rbase + offs[0]
+            # Separate writes: an edge between two regions has one side in each.
+            node0[e[side0_in]] = node_r[side0_in]
+            node1[e[~side0_in]] = node_r[~side0_in]
+        # Keep the boundary node second.
+        swap = node0 == b_node
+        node0, node1 = np.where(swap, node1, node0), np.where(swap, node0, node1)
+    odd = np.zeros(n_nodes, dtype=bool)
+    par = np.bincount(node0[mandatory], minlength=n_nodes) + np.bincount(
+        node1[mandatory], minlength=n_nodes
+    )
+    odd[:] = par % 2 == 1
+    free_e = np.flatnonzero(~mandatory & ~forbidden)
+    us = [node0[free_e]]
+    vs = [node1[free_e]]
+    ws = [np.ones(free_e.size)]
+    ls = [free_e]
+    regs = [edge_region[free_e]]
+    faces_turn = np.flatnonzero(base.allow_y & (base.face_costs > 0))
+    us.append(2 * faces_turn)
+    vs.append(2 * faces_turn + 1)
+    ws.append(base.face_costs[faces_turn])
+    ls.append(np.full(faces_turn.size, TURN))
+    regs.append(np.full(faces_turn.size, -1))
+    # Zero-cost turns: contract (merge the face's two nodes) as the plain graph does.
+    zero = np.flatnonzero(base.allow_y & (base.face_costs == 0))
+    merge = np.arange(n_nodes)
+    merge[2 * zero + 1] = 2 * zero
+    active = np.flatnonzero(state != FROZEN)
+    if active.size:
+        rb = rbase[active]
+        cr = problem.region_cost[active]
+        # Grid inner edges (c, L1): G2_1 - G3_0 and (c, L2): G0_0 - G3_1.
+        for a, b in ((5, 6), (0, 7)):
+            us.append(rb + a)
+            vs.append(rb + b)
+            ws.append(np.ones(active.size))
+            ls.append(np.full(active.size, LABEL_X))
+            regs.append(active)
+        for j in range(4):
+            ok = problem.grid_allow_y[active, j] & (cr > 0)
+            us.append(rb[ok] + 2 * j)
+            vs.append(rb[ok] + 2 * j + 1)
+            ws.append(cr[ok])
+            ls.append(np.full(int(ok.sum()), TURN))
+            regs.append(active[ok])
+            z = problem.grid_allow_y[active, j] & (cr == 0)
+            merge[rb[z] + 2 * j + 1] = rb[z] + 2 * j
+        # The lambda edge weighs -c: take it by default (flip its ends' parity) and
+        # let the T-join drop it at cost +c.
+        pos = cr > 0
+        us.append(rb[pos] + 8)
+        vs.append(rb[pos] + 9)
+        ws.append(cr[pos])
+        ls.append(np.full(int(pos.sum()), LABEL_LAMBDA))
+        regs.append(active[pos])
+        odd[rb[pos] + 8] ^= True
+        odd[rb[pos] + 9] ^= True
+        # c = 0: the lambda edge weighs 0, so its two nodes merge.
+        merge[rb[~pos] + 9] = rb[~pos] + 8
+        constant = float(mandatory.sum()) - float(cr.sum())
+    else:
+        constant = float(mandatory.sum())
+    u = merge[np.concatenate(us)]
+    v = merge[np.concatenate(vs)]
+    odd_m = np.zeros(n_nodes, dtype=bool)
+    np.logical_xor.at(odd_m, merge, odd)
+    odd_m[b_node] = False
+    keep = u != v
+    swap = u == b_node
+    u, v = np.where(swap, v, u), np.where(swap, u, v)
+    node_face = np.arange(n_nodes) // 2
+    node_face[b_node] = -1
+    if r:
+        node_face[2 * m + 1 :] = np.repeat(problem.regions.faces[:, 0], 10)
+    g = StripGraph(
+        n_nodes=n_nodes,
+        u=u[keep],
+        v=v[keep],
+        weight=np.concatenate(ws)[keep],
+        label=np.concatenate(ls)[keep],
+        face=np.zeros(int(keep.sum()), dtype=np.int64),
+        odd=odd_m,
+        node_face=node_face,
+    )
+    # The boundary node must be last for the solver: move it.
+    g = _boundary_last(g, b_node)
+    return g, np.concatenate(regs)[keep], constant
+
+
+def _boundary_last(g: StripGraph, b_node: int) -> StripGraph:
+    n = g.n_nodes
+    perm = np.arange(n)
+    perm[b_node] = n - 1
+    perm[b_node + 1 :] = np.arange(b_node, n - 1)
+    odd = np.zeros(n, dtype=bool)
+    odd[perm] = g.odd
+    nf = np.empty(n, dtype=np.int64)
+    nf[perm] = g.node_face
+    return StripGraph(
+        n_nodes=n,
+        u=perm[g.u],
+        v=perm[g.v],
+        weight=g.weight,
+        label=g.label,
+        face=g.face,
+        odd=odd,
+        node_face=nf,
+    )
+
+
+def _relaxation(problem: StableProblem, state: np.ndarray, backend: str):
+    g, reg, constant = _stable_graph(problem, state)
+    used, _, info = min_tjoin(g, backend=backend)
+    r = problem.n_regions
+    split = problem.base.mandatory.copy()
+    labels = g.label[used]
+    split[labels[labels >= 0]] = True
+    if r:
+        split[problem.region_edges[state == OPEN][:, [LONG1, LONG2]].ravel()] = True
+    x = np.zeros(r, dtype=bool)
+    x[reg[used][labels == LABEL_X]] = True
+    dropped = np.zeros(r, dtype=bool)
+    dropped[reg[used][labels == LABEL_LAMBDA]] = True
+    opened = (state != FROZEN) & ~dropped
+    # Regions with c = 0 have no lambda edge: opened when the long edges split.
+    if r:
+        zero_c = (problem.region_cost == 0) & (state == FREE)
+        opened[zero_c] = split[problem.region_edges[zero_c][:, LONG1]]
+    value = float(g.weight[used].sum()) + constant
+    touched = np.zeros(r, dtype=bool)
+    if r:
+        inner = np.zeros(r, dtype=bool)
+        inner_slots = [S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1]
+        inner |= split[problem.region_edges[:, inner_slots]].any(axis=1)
+        touched = (inner | x) & ~opened
+    return split, opened, x, value, touched, info
+
+
+def solve_stable_tjoin(
+    problem: StableProblem,
+    *,
+    backend: str = "fusion-blossom",
+    node_limit: int = 10000,
+    time_limit: float = 60.0,
+) -> StableSolution:
+    """Exact stable solver: T-join relaxation, branching on violating regions.
+
+    A region whose grid edges are split without the region being opened
+    violates the rules; branch on it (opened: its long edges mandatory; frozen:
+    its nine edges forbidden). Depth-first, opened first, pruned by the
+    relaxation bound. Every node is one T-join.
+    """
+    start = time.perf_counter()
+    r = problem.n_regions
+    best = None
+    best_value = np.inf
+    stack = [problem.state.copy()]
+    nodes = 0
+    open_bounds: list[float] = []
+    limited = False
+    root_bound = -np.inf
+    while stack:
+        if nodes >= node_limit or time.perf_counter() - start > time_limit:
+            limited = True
+            break
+        state = stack.pop()
+        nodes += 1
+        try:
+            split, opened, x, value, touched, _ = _relaxation(problem, state, backend)
+        except _Unmatchable:
+            if nodes == 1:
+                raise InfeasibleRefinementError(
+                    "no stable refinement satisfies the constraints",
+                    edges=np.flatnonzero(problem.base.mandatory | problem.base.forbidden),
+                ) from None
+            continue
+        if nodes == 1:
+            root_bound = value
+        if value >= best_value - 1e-9:
+            continue
+        if not touched.any():
+            best_value, best = value, (split, opened, x)
+            continue
+        # Branch on the first violating region.
+        j = int(np.flatnonzero(touched)[0])
+        frozen_state = state.copy()
+        frozen_state[j] = FROZEN
+        open_state = state.copy()
+        open_state[j] = OPEN
+        stack.append(frozen_state)
+        stack.append(open_state)
+    if best is None:
+        if limited:
+            raise SolverError(
+                f"the stable branch and bound found no refinement within {node_limit} nodes / "
+                f"{time_limit} s"
+            )
+        raise InfeasibleRefinementError("no stable refinement satisfies the constraints")
+    bound = best_value if not limited else max(root_bound, -np.inf)
+    del open_bounds
+    split, opened, x = best
+    log.debug("stable tjoin: %d nodes, %d regions, %s", nodes, r, "limited" if limited else "exact")
+    return _make(
+        problem,
+        split,
+        opened,
+        x,
+        solver="tjoin",
+        seconds=time.perf_counter() - start,
+        optimal=not limited,
+        bound=bound,
+        nodes=nodes,
+        info={"regions": r},
+    )
+
+
+def solve_stable(
+    problem: StableProblem, method: str = "auto", *, time_limit: float = 60.0
+) -> StableSolution:
+    """Solve a stable problem: ``auto``/``tjoin`` (exact, fast) or ``milp`` (reference)."""
+    if method in ("auto", "tjoin"):
+        return solve_stable_tjoin(problem, time_limit=time_limit)
+    if method == "milp":
+        return solve_stable_milp(problem, time_limit=time_limit)
+    raise InvalidProblemError(f"method must be 'auto', 'tjoin' or 'milp', got {method!r}")
+
+
+# ---------------------------------------------------------------------------
+# Compensation costs (paper appendix, d^1..d^16)
+# ---------------------------------------------------------------------------
+
+
+def compensation_costs() -> list[tuple[int, int]]:
+    """Compensation d of the 16 opened-region templates as ``(constant, times c)``.
+
+    For each conforming split of a y-region's faces with both long edges split,
+    d = (4 splits of the parent + the 2 x 2 grid's cost) - (2 splits + c for the
+    y + the cost Problem 6 charges the y-faces). Derived from the rules of this
+    module, not copied: tests compare it with the paper's table.
+    """
+    out = []
+    free = [S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1, DIAG]
+    # The y faces in P's orientation, as slots per local edge.
+    face_slots = {
+        "A": [S_V1M1, I_CM1, I_CM0, S_M0V1],
+        "B": [S_M1V2, LONG1, DIAG, I_CM1],
+        "C": [I_CM0, DIAG, LONG2, S_V0M0],
+    }
+    for bits in range(2**7):
+        s = np.zeros(9, dtype=int)
+        s[[LONG1, LONG2]] = 1
+        s[free] = [(bits >> i) & 1 for i in range(7)]
+        if any(sum(s[j] for j in slots) % 2 for slots in face_slots.values()):
+            continue
+        left_c = sum(_count_y([s[j] for j in slots]) for slots in face_slots.values())
+        left_const = int(s.sum())
+        x = 1 - s[DIAG]
+        vals = np.concatenate([s, [x, 0]])
+        grid = vals[GRID_SLOTS]
+        right_c = sum(_count_y(list(row)) for row in grid)
+        right_const = int(s[[S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1]].sum()) + 2 * x
+        # d = (4 + right) - (2 + c + left)
+        out.append((4 + right_const - 2 - left_const, right_c - 1 - left_c))
+    return out
+
+
+def _count_y(bits: list[int]) -> int:
+    return sum(
+        1
+        for k in range(4)
+        if bits[k] + bits[(k + 1) % 4] - bits[(k + 2) % 4] - bits[(k + 3) % 4] > 0
+    )
+
+
+def describe_regions(problem: StableProblem) -> str:
+    """One line per region state count, for logs."""
+    st = problem.state
+    return (
+        f"{problem.n_regions} y-regions: {int((st == OPEN).sum())} forced open, "
+        f"{int((st == FROZEN).sum())} frozen, {int((st == FREE).sum())} free "
+        f"(faces {_preview(problem.regions.faces[:, 0])})"
+    )
