@@ -58,6 +58,9 @@ __all__ = [
     "solve_stable_milp",
     "solve_stable_tjoin",
     "compensation_costs",
+    "apply_stable",
+    "refine_stable",
+    "StableRefinedMesh",
 ]
 
 log = logging.getLogger(__name__)
@@ -954,3 +957,328 @@ def describe_regions(problem: StableProblem) -> str:
         f"{int((st == FROZEN).sum())} frozen, {int((st == FREE).sum())} free "
         f"(faces {_preview(problem.regions.faces[:, 0])})"
     )
+
+
+# ---------------------------------------------------------------------------
+# Applying a stable solution
+# ---------------------------------------------------------------------------
+
+#: Template codes of faces made inside opened regions: 20 + the ordinary code of
+#: the grid cell they come from (their parent face does not contain them exactly).
+GRID_TEMPLATE_OFFSET = 20
+
+
+@dataclass(frozen=True, eq=False)
+class StableRefinedMesh:
+    """The result of :func:`apply_stable`: a refined mesh and its y-regions.
+
+    Attributes
+    ----------
+    refined : RefinedMesh
+        Mesh, parent map, history, template codes (``20 + code`` inside opened
+        regions), this round's new y-faces (``y_region``) and ``local``.
+    regions : YRegions
+        All y-regions of the output mesh (frozen ones carried over, new ones), the
+        input of the next stable round.
+    """
+
+    refined: object
+    regions: YRegions
+
+    @property
+    def mesh(self):
+        return self.refined.mesh
+
+    @property
+    def history(self):
+        return self.refined.history
+
+
+class _Bare:
+    """Just the arrays :func:`apply_refinement` reads from a mesh."""
+
+    def __init__(self, p, t):
+        self.p, self.t = p, t
+        self.boundaries = None
+        self.subdomains = None
+
+
+def _plain_solution(topo: QuadTopology, split: np.ndarray):
+    from .solution import RefinementSolution
+
+    m = topo.n_faces
+    problem = RefinementProblem(
+        topology=topo,
+        mandatory=split,
+        forbidden=np.zeros(topo.n_edges, dtype=bool),
+        y_costs=np.zeros((4, m)),
+        allow_y=np.ones(m, dtype=bool),
+        scheme="simple",
+    )
+    return RefinementSolution(
+        problem=problem,
+        split=split,
+        y=np.zeros((0, 2), dtype=np.int64),
+        objective=0.0,
+        bound=0.0,
+        solver="stable",
+        seconds=0.0,
+        optimal=True,
+    )
+
+
+def _lookup(topo: QuadTopology, pairs: np.ndarray) -> np.ndarray:
+    """Edge ids of vertex pairs, -1 for pairs that are not edges."""
+    n = topo.n_vertices
+    a = np.minimum(pairs[:, 0], pairs[:, 1]).astype(np.int64)
+    b = np.maximum(pairs[:, 0], pairs[:, 1]).astype(np.int64)
+    keys = a * n + b
+    all_keys = topo.edges[0].astype(np.int64) * n + topo.edges[1]
+    idx = np.minimum(np.searchsorted(all_keys, keys), len(all_keys) - 1)
+    return np.where(all_keys[idx] == keys, idx, -1)
+
+
+def _inverse_bilinear(quad: np.ndarray, pts: np.ndarray, iterations: int = 30) -> np.ndarray:
+    """Reference coordinates of points in bilinear quads, Newton's method.
+
+    quad (2, 4, K) corners, pts (2, K) -> (2, K).
+    """
+    ab = np.full(pts.shape, 0.5)
+    q0, q1, q2, q3 = (quad[:, k] for k in range(4))
+    for _ in range(iterations):
+        a, b = ab
+        f = (q0 * (1 - a) * (1 - b) + q1 * a * (1 - b) + q2 * a * b + q3 * (1 - a) * b) - pts
+        da = (q1 - q0) * (1 - b) + (q2 - q3) * b
+        db = (q3 - q0) * (1 - a) + (q2 - q1) * a
+        det = da[0] * db[1] - da[1] * db[0]
+        step_a = (f[0] * db[1] - f[1] * db[0]) / det
+        step_b = (da[0] * f[1] - da[1] * f[0]) / det
+        ab = ab - np.stack([step_a, step_b])
+    return ab
+
+
+def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefinedMesh:
+    """Refine with a stable solution: open regions become their parent's 2 x 2 grid.
+
+    Faces outside opened regions get the ordinary templates; each opened region
+    is replaced by its grid cells G0..G3 refined by the ordinary templates, the
+    halves of its long edges unsplit. The pieces are joined along their shared
+    edges (no point search).
+
+    Parameters
+    ----------
+    mesh : MeshQuad1
+        The mesh the problem was formulated on.
+    solution : StableSolution
+    history : MeshHistory, optional
+        Of ``mesh``; None when it is the original mesh.
+    """
+    from skfem import MeshQuad1
+
+    from .templates import MeshHistory, RefinedMesh, apply_refinement
+
+    prob = solution.problem
+    topo = prob.topology
+    p, t = topo.p, topo.t
+    m, n = topo.n_faces, topo.n_vertices
+    hist = history if history is not None else MeshHistory.identity(p, t)
+    regions = prob.regions
+    opened = np.flatnonzero(solution.opened)
+    in_open = np.zeros(m, dtype=bool)
+    in_open[regions.faces[opened].ravel()] = True
+    sub_faces = np.flatnonzero(~in_open)
+
+    # Outside the opened regions: the ordinary templates.
+    topo_sub = quad_topology_unchecked(p, t[:, sub_faces])
+    sub_to_cur = topo.edge_ids(topo_sub.edges.T)
+    split_sub = solution.split[sub_to_cur]
+    hist_sub = MeshHistory(
+        origin=hist.origin[sub_faces],
+        param=hist.param[:, :, sub_faces],
+        origin_corners=hist.origin_corners[:, :, sub_faces],
+    )
+    out1 = apply_refinement(
+        _Bare(p, t[:, sub_faces]), _plain_solution(topo_sub, split_sub), history=hist_sub
+    )
+    p1 = out1.mesh.p
+    mid = np.full(topo.n_edges, -1, dtype=np.int64)
+    sub_split = np.flatnonzero(split_sub)
+    mid[sub_to_cur[sub_split]] = n + np.arange(sub_split.size)
+
+    # Opened regions: the grid cells, refined like any four quads.
+    ro = opened.size
+    if ro:
+        verts = regions.vertices[opened]
+        re = prob.region_edges[opened]
+        grid_param = _grid_param(hist.param, YRegions(regions.faces[opened], verts), t)
+        a_faces = regions.faces[opened, 0]
+        l_ids = np.stack([mid[re[:, LONG1]], mid[re[:, LONG2]]], axis=1)  # (Ro, 2)
+        # Long edges on the domain boundary have no outside face to make their midpoint.
+        missing = l_ids < 0
+        # One new midpoint per long edge, even when two opened regions share it; the
+        # grid of a region that has it as a short edge then reuses it (below).
+        long_e = re[:, [LONG1, LONG2]][missing]
+        uniq, first, inv = np.unique(long_e, return_index=True, return_inverse=True)
+        l_ids[missing] = p1.shape[1] + inv
+        mid[uniq] = p1.shape[1] + np.arange(uniq.size)
+        # Parametric position of L1 = G2 corner 1, L2 = G0 corner 3.
+        l_param = np.stack(
+            [grid_param[:, 1, 4 * np.arange(ro) + 2], grid_param[:, 3, 4 * np.arange(ro)]],
+            axis=2,
+        )  # (2, Ro, 2)
+        corners = hist.origin_corners[:, :, a_faces]  # (2, 4, Ro)
+        a_, b_ = l_param[0], l_param[1]
+        w = np.stack([(1 - a_) * (1 - b_), a_ * (1 - b_), a_ * b_, (1 - a_) * b_])  # (4,Ro,2)
+        l_xy = np.einsum("dkr,krj->drj", corners, w)  # (2, Ro, 2)
+        p_g = np.concatenate([p1, l_xy[:, missing][:, first]], axis=1)
+        roles = np.concatenate([verts, l_ids], axis=1)  # (Ro, 9)
+        t_g = roles[:, GRID_CORNERS].reshape(4 * ro, 4).T
+        topo_g = quad_topology_unchecked(p_g, t_g)
+        vals = np.zeros((ro, 11), dtype=bool)
+        vals[:, :9] = solution.split[re]
+        vals[:, X] = solution.grid_x[opened]
+        bits = vals[:, GRID_SLOTS].reshape(4 * ro, 4).T  # (4, 4 Ro)
+        split_g = np.zeros(topo_g.n_edges, dtype=bool)
+        split_g[topo_g.face_edges[bits]] = True
+        hist_g = MeshHistory(
+            origin=np.repeat(hist.origin[a_faces], 4),
+            param=grid_param,
+            origin_corners=np.repeat(corners, 4, axis=2),
+        )
+        out2 = apply_refinement(_Bare(p_g, t_g), _plain_solution(topo_g, split_g), history=hist_g)
+        # Join: a split edge shared with the outside, or a long edge of another
+        # opened region, has its midpoint already.
+        n_g = p_g.shape[1]
+        g_split = np.flatnonzero(split_g)
+        g_cur = _lookup(topo, topo_g.edges[:, g_split].T)
+        dup_target = np.where(g_cur >= 0, mid[np.maximum(g_cur, 0)], -1)
+        n2 = out2.mesh.p.shape[1]
+        remap = np.arange(n2, dtype=np.int64)
+        new_ids = np.arange(n_g, n2)
+        is_dup = np.zeros(n2, dtype=bool)
+        is_dup[n_g + np.flatnonzero(dup_target >= 0)] = True
+        keep_new = new_ids[~is_dup[n_g:]]
+        remap[keep_new] = n_g + np.arange(keep_new.size)
+        dup_pos = np.flatnonzero(dup_target >= 0)
+        remap[n_g + dup_pos] = dup_target[dup_pos]
+        fresh = (g_cur >= 0) & (dup_target < 0)
+        mid[g_cur[fresh]] = remap[n_g + np.flatnonzero(fresh)]
+        p_out = np.concatenate([p_g, out2.mesh.p[:, keep_new]], axis=1)
+        t2 = remap[out2.mesh.t]
+        t_out = np.concatenate([out1.mesh.t, t2], axis=1)
+        g_parent = regions.faces[
+            opened[np.arange(4 * ro) // 4], GRID_PARENT_ROLE[np.arange(4 * ro) % 4]
+        ]
+        parent = np.concatenate([sub_faces[out1.parent], g_parent[out2.parent]])
+        origin = np.concatenate([out1.history.origin, out2.history.origin])
+        param = np.concatenate([out1.history.param, out2.history.param], axis=2)
+        ocorners = np.concatenate(
+            [out1.history.origin_corners, out2.history.origin_corners], axis=2
+        )
+        template = np.concatenate(
+            [out1.template, (out2.template + GRID_TEMPLATE_OFFSET).astype(np.int8)]
+        )
+        y2 = np.where(out2.y_region >= 0, out2.y_region + out1.n_y_regions, -1)
+        y_region = np.concatenate([out1.y_region, y2])
+        # Grid children: corners in their parent's reference square.
+        m1 = out1.mesh.t.shape[1]
+        child_param = out2.history.param  # (2, 4, K)
+        par_param = hist.param[:, :, parent[m1:]]  # (2, 4, K)
+        k = child_param.shape[2]
+        loc2 = (
+            _inverse_bilinear(
+                np.repeat(par_param, 4, axis=2), child_param.transpose(0, 2, 1).reshape(2, -1)
+            )
+            .reshape(2, k, 4)
+            .transpose(0, 2, 1)
+        )
+        local = np.concatenate([out1.local, loc2], axis=2)
+    else:
+        p_out, t_out = p1, out1.mesh.t
+        parent = sub_faces[out1.parent]
+        origin, param = out1.history.origin, out1.history.param
+        ocorners, template = out1.history.origin_corners, out1.template
+        y_region, local = out1.y_region, out1.local
+
+    # Named boundaries and subdomains, through the split edges' midpoints.
+    boundaries = None
+    named = getattr(mesh, "boundaries", None)
+    final_topo = None
+    if named:
+        final_topo = quad_topology_unchecked(p_out, t_out)
+        boundaries = {}
+        for name, facets in named.items():
+            facets = np.asarray(facets, dtype=np.int64)
+            ends = topo.edges[:, facets]
+            cut = mid[facets] >= 0
+            pairs = np.concatenate(
+                [
+                    ends[:, ~cut].T,
+                    np.stack([ends[0, cut], mid[facets[cut]]], axis=1),
+                    np.stack([mid[facets[cut]], ends[1, cut]], axis=1),
+                ]
+            )
+            boundaries[name] = np.sort(final_topo.edge_ids(pairs))
+    subdomains = None
+    if getattr(mesh, "subdomains", None) is not None:
+        subdomains = {}
+        for name, cells in mesh.subdomains.items():
+            inside = np.zeros(m, dtype=bool)
+            inside[np.asarray(cells, dtype=np.int64)] = True
+            subdomains[name] = np.flatnonzero(inside[parent])
+    out_mesh = MeshQuad1(p_out, t_out, _boundaries=boundaries, _subdomains=subdomains)
+    out_hist = MeshHistory(origin=origin, param=param, origin_corners=ocorners)
+    refined = RefinedMesh(
+        mesh=out_mesh,
+        parent=parent,
+        history=out_hist,
+        template=template,
+        y_region=y_region,
+        solution=solution,
+        local=local,
+    )
+    # Regions of the output: frozen ones (their faces were copied) and new ones.
+    frozen = np.flatnonzero(~solution.opened)
+    sub_index = np.full(m, -1, dtype=np.int64)
+    sub_index[sub_faces] = np.arange(sub_faces.size)
+    carried_faces = np.searchsorted(out1.parent, sub_index[regions.faces[frozen]])
+    new = regions_from_labels(t_out, param, y_region)
+    next_regions = YRegions(
+        faces=np.concatenate([carried_faces.reshape(-1, 3), new.faces]),
+        vertices=np.concatenate([regions.vertices[frozen], new.vertices]),
+    )
+    return StableRefinedMesh(refined=refined, regions=next_regions)
+
+
+def quad_topology_unchecked(p, t):
+    from .topology import quad_topology
+
+    return quad_topology(p, t, check=False)
+
+
+def refine_stable(
+    mesh,
+    split,
+    *,
+    c: float | np.ndarray = 1.0,
+    history=None,
+    regions: YRegions | None = None,
+    forbid=None,
+    no_y=None,
+    method: str = "auto",
+    time_limit: float = 60.0,
+) -> StableRefinedMesh:
+    """Formulate, solve and apply one stable round.
+
+    Returns
+    -------
+    StableRefinedMesh
+        ``.refined`` (RefinedMesh, its ``solution`` a :class:`StableSolution`) and
+        ``.regions`` for the next round: pass ``history=out.history,
+        regions=out.regions`` with ``out.mesh``.
+    """
+    problem = formulate_stable(
+        mesh, split, c=c, forbid=forbid, no_y=no_y, history=history, regions=regions
+    )
+    solution = solve_stable(problem, method, time_limit=time_limit)
+    return apply_stable(mesh, solution, history=history)
