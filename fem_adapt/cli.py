@@ -7,7 +7,18 @@ Usage::
                                      [--solver {auto,tjoin,milp} | --naive]
                                      [--time-limit SECONDS] [--stats-json FILE]
                                      [-v] [--quiet]
+    fem-adapt run CASE --out DIR [--element {Q1,Q2}] [--uniform] [--max-dofs N]
+                                 [--max-elements N] [--rounds K] [--tol TOL]
+                                 [--theta T] [--marking {doerfler,maximum}]
+                                 [--estimator {residual,kelly,zz}] [--isotropic]
+                                 [--ratio R] [-c C] [--y-faces {square,all}]
+                                 [--resume] [--no-meshes] [-v] [--quiet]
     fem-adapt --version
+
+``run`` runs the adaptive loop (:func:`fem_adapt.adapt.adapt`) on a case of the
+``cases`` package (``cases/<CASE>`` with a ``make_case(element)`` function) and
+writes DIR/history.csv, DIR/history.json, DIR/round_XXX.vtu, DIR/state/ and
+DIR/convergence.png.
 
 ``refine`` reads INPUT (any meshio format), builds the mandatory set S as the union
 of the edges named by the ``--split-*`` options, solves the refinement problem,
@@ -165,6 +176,29 @@ def build_parser() -> argparse.ArgumentParser:
         help="penalty of one y-configuration relative to one split (default 1.0)",
     )
     refine.add_argument("--three", action="store_true", help="3-refinement (split edges in three)")
+    form = refine.add_mutually_exclusive_group()
+    form.add_argument(
+        "--stable",
+        dest="stable",
+        action="store_true",
+        default=True,
+        help="stable formulation (paper Problem 13; the default): y-regions open into "
+        "regular grids, no y in faces that are not parametric squares",
+    )
+    form.add_argument(
+        "--simple",
+        dest="stable",
+        action="store_false",
+        help="simple formulation (paper Problem 6)",
+    )
+    refine.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        metavar="K",
+        help="apply K rounds, re-evaluating --split-boundary / --split-where on each "
+        "refined mesh; round k is also written as OUTPUT's stem + '_round{k}'",
+    )
     how = refine.add_mutually_exclusive_group()
     how.add_argument(
         "--solver", choices=("auto", "tjoin", "milp"), default="auto", help="default: auto"
@@ -185,7 +219,89 @@ def build_parser() -> argparse.ArgumentParser:
         "--stats-json", metavar="FILE", help="also write the statistics as JSON to FILE"
     )
     refine.set_defaults(func=_cmd_refine)
+    _add_run(sub, common)
     return parser
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    value = _positive(text)
+    if value > 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+    return value
+
+
+def _add_run(sub, common) -> None:
+    run = sub.add_parser(
+        "run",
+        parents=[common],
+        help="run an adaptive convergence study on a case",
+        description=(
+            "Solve, estimate, mark, refine and transfer, round after round, on the case "
+            "CASE (a module of the cases package, e.g. lshape), and write the history, "
+            "the meshes and a convergence plot to DIR."
+        ),
+    )
+    run.add_argument("case", metavar="CASE", help="case name, e.g. lshape")
+    run.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    run.add_argument("--element", choices=("Q1", "Q2"), default="Q1", help="default: Q1")
+    run.add_argument(
+        "--uniform", action="store_true", help="refine every element 1-to-4 every round"
+    )
+    run.add_argument("--max-dofs", type=_count, metavar="N", help="never solve more DOFs")
+    run.add_argument("--max-elements", type=_count, metavar="N", help="never solve more elements")
+    run.add_argument("--rounds", type=_count, default=20, metavar="K", help="default: 20")
+    run.add_argument("--tol", type=_positive, metavar="TOL", help="stop at estimate <= TOL")
+    run.add_argument(
+        "--theta", type=_fraction, default=0.5, metavar="T", help="marking fraction (0.5)"
+    )
+    run.add_argument(
+        "--marking", choices=("doerfler", "maximum"), default="doerfler", help="default: doerfler"
+    )
+    run.add_argument(
+        "--estimator",
+        choices=("residual", "kelly", "zz"),
+        default="residual",
+        help="default: residual",
+    )
+    run.add_argument("--isotropic", action="store_true", help="split all edges of marked elements")
+    run.add_argument(
+        "--ratio",
+        type=_positive,
+        default=2.0,
+        metavar="R",
+        help="directional indicators within this factor refine both directions (2)",
+    )
+    run.add_argument(
+        "-c",
+        "--c",
+        dest="c",
+        type=_non_negative,
+        default=1.0,
+        metavar="C",
+        help="penalty of one y-configuration relative to one split (default 1.0)",
+    )
+    run.add_argument(
+        "--y-faces",
+        choices=("square", "all"),
+        default="square",
+        help="where y-configurations may go (default: square faces of the original "
+        "parametrisation)",
+    )
+    run.add_argument(
+        "--resume", action="store_true", help="continue from the last complete round in DIR"
+    )
+    run.add_argument("--no-meshes", action="store_true", help="do not write round_XXX.vtu")
+    run.set_defaults(func=_cmd_run)
 
 
 # ---------------------------------------------------------------------------
@@ -364,6 +480,8 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     from .io import read_mesh, stage_mesh, stage_text
     from .naive import naive_solution
     from .solve import solve
+    from .stable import refine_stable
+    from .state import state_cell_data
     from .templates import apply_refinement
     from .validate import validate_refinement
 
@@ -371,53 +489,91 @@ def _cmd_refine(args: argparse.Namespace) -> int:
         raise _UsageError(
             "refine needs at least one of --split-edges, --split-boundary, --split-where"
         )
+    if args.rounds < 1:
+        raise _UsageError(f"--rounds must be at least 1, got {args.rounds}")
+    if args.rounds > 1 and args.split_edges:
+        raise _UsageError(
+            "--split-edges names vertices of the input mesh, so it cannot be re-evaluated "
+            "each round: with --rounds use --split-boundary or --split-where"
+        )
     started = time.perf_counter()
     mesh = read_mesh(args.input)
-    topo = quad_topology(mesh.p, mesh.t, check=False)  # read_mesh checked it
-    split = _mandatory(args, mesh, topo)
     scheme = "three" if args.three else "simple"
-    problem = formulate(topo, split, c=args.c, scheme=scheme)
-    if args.naive:
-        solution = naive_solution(problem)
-    else:
-        solution = solve(problem, args.solver, time_limit=args.time_limit)
-    logger.info("solved: %s", solution.summary())
-    refined = apply_refinement(mesh, solution)
-    report = validate_refinement(
-        refined,
-        reference=mesh,
-        mandatory_pairs=topo.edges[:, split].T,
-        y=solution.n_y,
-        subdivision=3 if args.three else 2,
-    )
-    stats = {
-        "faces": report.faces,
-        "vertices": report.vertices,
-        "splits": solution.n_splits,
-        "y": solution.n_y,
-        "objective": _json_number(float(solution.objective)),
-        "bound": _json_number(float(solution.bound)),
-        "solver": solution.solver,
-        "seconds": float(solution.seconds),
-        # extras
-        "optimal": bool(solution.optimal),
-        "gap": _json_number(float(solution.gap)),
-        "scheme": scheme,
-        "c": float(args.c),
-        "mandatory": int(split.sum()),
-        "input_faces": topo.n_faces,
-        "input_vertices": topo.n_vertices,
-        "min_angle_deg": report.min_angle_deg,
-        "max_angle_deg": report.max_angle_deg,
-        "valence_histogram": {str(k): v for k, v in report.valence_histogram.items()},
-        "input": str(args.input),
-        "output": str(args.output),
-    }
-    text = json.dumps(stats, indent=2, allow_nan=False) + "\n" if args.stats_json else None
-    staged = [stage_mesh(args.output, refined)]
+    stable = args.stable and not args.three and not args.naive
+    history, regions = None, None
+    out_path = Path(args.output)
+    all_stats, staged = [], []
     try:
-        if text is not None:
-            staged.append(stage_text(args.stats_json, text))
+        for k in range(1, args.rounds + 1):
+            topo = quad_topology(mesh.p, mesh.t, check=False)  # read_mesh / refine checked it
+            split = _mandatory(args, mesh, topo)
+            if stable:
+                out = refine_stable(
+                    mesh,
+                    split,
+                    c=args.c,
+                    history=history,
+                    regions=regions,
+                    method=args.solver,
+                    time_limit=args.time_limit,
+                )
+                refined, solution = out.refined, out.refined.solution
+                next_regions = out.regions
+            else:
+                problem = formulate(topo, split, c=args.c, scheme=scheme)
+                if args.naive:
+                    solution = naive_solution(problem)
+                else:
+                    solution = solve(problem, args.solver, time_limit=args.time_limit)
+                refined = apply_refinement(mesh, solution, history=history)
+                next_regions = None
+            logger.info("round %d solved: %s", k, solution.summary())
+            report = validate_refinement(
+                refined,
+                reference=mesh,
+                mandatory_pairs=topo.edges[:, split].T,
+                y=solution.n_y,
+                subdivision=3 if args.three else 2,
+            )
+            stats = {
+                "faces": report.faces,
+                "vertices": report.vertices,
+                "splits": solution.n_splits,
+                "y": solution.n_y,
+                "objective": _json_number(float(solution.objective)),
+                "bound": _json_number(float(solution.bound)),
+                "solver": solution.solver,
+                "seconds": float(solution.seconds),
+                # extras
+                "round": k,
+                "optimal": bool(solution.optimal),
+                "gap": _json_number(float(solution.gap)),
+                "scheme": scheme,
+                "formulation": "stable" if stable else ("naive" if args.naive else "simple"),
+                "c": float(args.c),
+                "mandatory": int(split.sum()),
+                "input_faces": topo.n_faces,
+                "input_vertices": topo.n_vertices,
+                "min_angle_deg": report.min_angle_deg,
+                "max_angle_deg": report.max_angle_deg,
+                "valence_histogram": {str(v): n for v, n in report.valence_histogram.items()},
+                "input": str(args.input),
+                "output": str(args.output),
+            }
+            if stable:
+                stats["branch_nodes"] = int(solution.nodes)
+                stats["y_regions"] = int(solution.problem.n_regions)
+                stats["opened"] = int(solution.opened.sum())
+            all_stats.append(stats)
+            mesh, history, regions = refined.mesh, refined.history, next_regions
+            data = state_cell_data(history, regions)
+            if args.rounds > 1:
+                path_k = out_path.with_name(f"{out_path.stem}_round{k}{out_path.suffix}")
+                staged.append(stage_mesh(path_k, refined, cell_data=data))
+        staged.append(stage_mesh(args.output, refined, cell_data=data))
+        if args.stats_json:
+            payload = all_stats if args.rounds > 1 else all_stats[0]
+            staged.append(stage_text(args.stats_json, json.dumps(payload, indent=2) + "\n"))
         done: list[Path] = []
         try:
             for s in staged:
@@ -431,8 +587,107 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             s.discard()
     total = time.perf_counter() - started
     logger.info("done in %.3f s", total)
+    if not args.quiet:  # only once everything is written: no statistics for a failed run
+        for stats in all_stats:
+            if args.rounds > 1:
+                print(f"round {stats['round']}")
+            _print_stats(stats, str(args.output))
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------------------
+# run
+# ---------------------------------------------------------------------------
+
+_CASE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+def _available_cases() -> list[str]:
+    import pkgutil
+
+    try:
+        import cases
+    except ImportError:
+        return []
+    return sorted(
+        m.name for m in pkgutil.iter_modules(cases.__path__) if not m.name.startswith("_")
+    )
+
+
+def load_case(name: str, element: str = "Q1"):
+    """The :class:`~fem_adapt.adapt.Case` ``cases.<name>.make_case(element)``."""
+    import importlib
+
+    available = _available_cases()
+    if not _CASE_NAME.fullmatch(name) or name not in available:
+        raise InvalidProblemError(
+            f"unknown case {name!r}; available cases: {', '.join(available) or 'none'}"
+        )
+    module = importlib.import_module(f"cases.{name}")
+    make_case = getattr(module, "make_case", None)
+    if make_case is None:
+        raise InvalidProblemError(f"cases.{name} has no make_case(element) function")
+    return make_case(element)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .adapt import adapt, convergence_rate, plot_convergence
+
+    case = load_case(args.case, args.element)
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InvalidProblemError(f"--out {out}: cannot create the directory: {e}") from None
+    result = adapt(
+        case.problem,
+        case.mesh,
+        estimator=args.estimator,
+        marking=args.marking,
+        theta=args.theta,
+        anisotropic=not args.isotropic,
+        ratio=args.ratio,
+        uniform=args.uniform,
+        c=args.c,
+        y_faces=args.y_faces,
+        tol=args.tol,
+        rounds=args.rounds,
+        max_elements=args.max_elements,
+        max_dofs=args.max_dofs,
+        exact_norm=case.exact_norm,
+        out=out,
+        resume=args.resume,
+        write_meshes=not args.no_meshes,
+        progress=None if not args.quiet else False,
+    )
+    mode = "uniform" if args.uniform else "adaptive"
+    title = f"{case.name}, {args.element}, {mode}"
+    plot = plot_convergence(result.rows, out / "convergence.png", title=title)
     if not args.quiet:
-        _print_stats(stats, str(args.output))
+        dofs = [r["dofs"] for r in result.rows]
+        rate = convergence_rate(dofs, [r["error"] for r in result.rows])
+        est_rate = convergence_rate(dofs, [r["estimate"] for r in result.rows])
+        last = result.rows[-1]
+        rows = [
+            ("case", f"{case.name} ({case.description})" if case.description else case.name),
+            ("run", f"{args.element}, {mode}, {len(result.rows)} rounds, stop: {result.stop}"),
+            ("last round", f"{last['dofs']} DOFs, {last['elements']} elements"),
+            ("estimate", f"{last['estimate']:.4g} (rate {est_rate:.3f})"),
+        ]
+        if last["error"] is not None:
+            rel = last.get("relative_error")
+            rows.append(
+                (
+                    "energy error",
+                    f"{last['error']:.4g}"
+                    + (f" ({100 * rel:.3g}% relative)" if rel is not None else "")
+                    + f", rate {rate:.3f}",
+                )
+            )
+        rows += [("history", str(out / "history.csv")), ("plot", str(plot))]
+        width = max(len(k) for k, _ in rows)
+        for key, value in rows:
+            print(f"{key:<{width}}  {value}")
     return EXIT_OK
 
 

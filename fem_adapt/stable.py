@@ -817,30 +817,41 @@ def solve_stable_tjoin(
     problem: StableProblem,
     *,
     backend: str = "fusion-blossom",
-    node_limit: int = 10000,
+    node_limit: int = 2000,
     time_limit: float = 60.0,
 ) -> StableSolution:
     """Exact stable solver: T-join relaxation, branching on violating regions.
 
     A region whose grid edges are split without the region being opened
-    violates the rules; branch on it (opened: its long edges mandatory; frozen:
-    its nine edges forbidden). Depth-first, opened first, pruned by the
-    relaxation bound. Every node is one T-join.
+    violates the rules. With violating regions ``r1..rk`` (in order) the node is
+    partitioned into ``k + 1`` children: ``r1`` frozen; ``r1`` opened and ``r2``
+    frozen; ...; all of them opened. The all-opened child is explored first (a
+    dive to a feasible refinement), then the open nodes best bound first; a node
+    whose relaxation is no better than the incumbent is pruned. Every node is one
+    T-join. Exact when the search ends; on a node or time limit the incumbent is
+    returned with the smallest open bound and ``optimal=False``.
     """
+    import heapq
+
     start = time.perf_counter()
     r = problem.n_regions
     best = None
     best_value = np.inf
-    stack = [problem.state.copy()]
+    heap: list[tuple[float, int, np.ndarray]] = []
+    dive: list[np.ndarray] = [problem.state.copy()]
     nodes = 0
-    open_bounds: list[float] = []
+    counter = 0
     limited = False
-    root_bound = -np.inf
-    while stack:
+    while dive or heap:
         if nodes >= node_limit or time.perf_counter() - start > time_limit:
             limited = True
             break
-        state = stack.pop()
+        if dive:
+            state = dive.pop()
+        else:
+            lb, _, state = heapq.heappop(heap)
+            if lb >= best_value - 1e-9:
+                continue
         nodes += 1
         try:
             split, opened, x, value, touched, _ = _relaxation(problem, state, backend)
@@ -851,21 +862,24 @@ def solve_stable_tjoin(
                     edges=np.flatnonzero(problem.base.mandatory | problem.base.forbidden),
                 ) from None
             continue
-        if nodes == 1:
-            root_bound = value
         if value >= best_value - 1e-9:
             continue
         if not touched.any():
             best_value, best = value, (split, opened, x)
             continue
-        # Branch on the first violating region.
-        j = int(np.flatnonzero(touched)[0])
-        frozen_state = state.copy()
-        frozen_state[j] = FROZEN
-        open_state = state.copy()
-        open_state[j] = OPEN
-        stack.append(frozen_state)
-        stack.append(open_state)
+        violating = np.flatnonzero(touched)
+        prefix = state.copy()
+        for j in violating:
+            child = prefix.copy()
+            child[j] = FROZEN
+            counter += 1
+            heapq.heappush(heap, (value, counter, child))
+            prefix[j] = OPEN
+        if best is None:
+            dive.append(prefix)
+        else:
+            counter += 1
+            heapq.heappush(heap, (value, counter, prefix))
     if best is None:
         if limited:
             raise SolverError(
@@ -873,8 +887,8 @@ def solve_stable_tjoin(
                 f"{time_limit} s"
             )
         raise InfeasibleRefinementError("no stable refinement satisfies the constraints")
-    bound = best_value if not limited else max(root_bound, -np.inf)
-    del open_bounds
+    open_bounds = [lb for lb, _, _ in heap] + ([] if not dive else [-np.inf])
+    bound = min([best_value] + open_bounds) if limited else best_value
     split, opened, x = best
     log.debug("stable tjoin: %d nodes, %d regions, %s", nodes, r, "limited" if limited else "exact")
     return _make(

@@ -1,0 +1,343 @@
+"""Stable refinement: exact fast solver vs MIP, rules, stability, persistence."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fem_adapt import formulate, mesh_report, quad_topology, solve, validate_refinement
+from fem_adapt.cli import main
+from fem_adapt.io import read_mesh
+from fem_adapt.meshes import annulus, grid, jittered_grid
+from fem_adapt.stable import (
+    FROZEN,
+    OPEN,
+    apply_stable,
+    compensation_costs,
+    evaluate_stable,
+    formulate_stable,
+    parametric_squares,
+    refine_stable,
+    solve_stable_milp,
+    solve_stable_tjoin,
+)
+from fem_adapt.state import load_state, save_state
+from fem_adapt.templates import apply_refinement
+
+DATA = Path(__file__).parent / "data"
+
+# Paper appendix, d^1..d^16 for constant c, as (constant, coefficient of c).
+PAPER_D = [
+    (-1, -3), (-1, -1), (-1, -1), (-1, -3), (2, 2), (2, 0), (2, 0), (2, 2),
+    (2, -2), (2, 0), (2, 0), (2, -2), (-1, 1), (-1, -1), (-1, -1), (-1, 1),
+]  # fmt: skip
+
+
+def test_compensation_costs_equal_the_paper_table():
+    derived = compensation_costs()
+    assert len(derived) == 16
+    assert Counter((int(a), int(b)) for a, b in derived) == Counter(PAPER_D)
+    for c in (0.0, 1.0, 2.5, 10.0):
+        assert sorted(a + b * c for a, b in derived) == sorted(a + b * c for a, b in PAPER_D)
+
+
+def _round_stable(mesh, history, regions, mandatory, c, method="auto"):
+    problem = formulate_stable(mesh, mandatory, c=c, history=history, regions=regions)
+    sol = solve_stable_tjoin(problem) if method == "auto" else solve_stable_milp(problem)
+    return problem, sol
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+@given(
+    kind=st.sampled_from(["grid", "jittered", "annulus"]),
+    size=st.integers(2, 5),
+    rounds=st.integers(1, 3),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_stable_tjoin_equals_milp_over_rounds(kind, size, rounds, seed):
+    rng = np.random.default_rng(seed)
+    if kind == "grid":
+        mesh = grid(size, int(rng.integers(2, 5)))
+    elif kind == "jittered":
+        mesh = jittered_grid(size, size, seed=int(rng.integers(1000)))
+    else:
+        mesh, _ = annulus(size + 3, 2)
+    history, regions = None, None
+    for _ in range(rounds):
+        topo = quad_topology(mesh.p, mesh.t)
+        mandatory = rng.random(topo.n_edges) < rng.choice([0.03, 0.08, 0.2])
+        mandatory[rng.integers(topo.n_edges)] = True
+        c = float(rng.choice([0.0, 0.5, 1.0, 2.0, 3.0, 10.0, 100.0]))
+        problem = formulate_stable(mesh, mandatory, c=c, history=history, regions=regions)
+        fast = solve_stable_tjoin(problem)
+        ref = solve_stable_milp(problem)
+        assert ref.optimal and fast.optimal
+        assert fast.objective == pytest.approx(ref.objective, abs=1e-6)
+        assert fast.bound == pytest.approx(fast.objective)
+        # The objective is recomputed from the solution, independently of the solver.
+        assert evaluate_stable(problem, fast.split, fast.opened, fast.grid_x)[0] == pytest.approx(
+            fast.objective
+        )
+        out = apply_stable(mesh, fast, history=history)
+        if topo.n_faces * 4 > 400:  # keep the MIP instances small
+            break
+        mesh, history, regions = out.mesh, out.history, out.regions
+
+
+def _airfoil_select(mesh, topo):
+    mid = topo.p[:, topo.edges].mean(axis=1)
+    return topo.boundary & (np.hypot(mid[0], mid[1]) < 0.05)
+
+
+def _grid_select(mesh, topo):
+    mid = topo.p[:, topo.edges].mean(axis=1)
+    return topo.boundary & (mid[1] < 1e-12) & (mid[0] > 0.3) & (mid[0] < 0.6)
+
+
+def _param_min_angle(history) -> float:
+    x = history.param
+    a = np.roll(x, -1, axis=1) - x
+    b = np.roll(x, 1, axis=1) - x
+    cos = (a * b).sum(0) / np.linalg.norm(a, axis=0) / np.linalg.norm(b, axis=0)
+    return float(np.degrees(np.arccos(np.clip(cos, -1, 1))).min())
+
+
+def _run(mesh, select, rounds, stable):
+    history, regions, angles = None, None, []
+    for _ in range(rounds):
+        topo = quad_topology(mesh.p, mesh.t)
+        mandatory = select(mesh, topo)
+        if stable:
+            out = refine_stable(mesh, mandatory, c=1.0, history=history, regions=regions)
+            refined, regions = out.refined, out.regions
+        else:
+            refined = apply_refinement(
+                mesh, solve(formulate(topo, mandatory, c=1.0)), history=history
+            )
+        report = validate_refinement(
+            refined, reference=mesh, mandatory_pairs=topo.edges[:, mandatory].T
+        )
+        mesh, history = refined.mesh, refined.history
+        angles.append((report.min_angle_deg, _param_min_angle(history)))
+    return np.array(angles)
+
+
+def test_stability_on_a_grid():
+    stable = _run(grid(8, 8), _grid_select, 8, stable=True)
+    simple = _run(grid(8, 8), _grid_select, 8, stable=False)
+    # Stable: the minimum angle does not depend on the round (45 deg: the y's kites).
+    assert stable[:, 0].min() >= 44.9 and stable[:, 1].min() >= 44.9
+    # Simple: splitting y-configurations again makes the angles shrink.
+    assert simple[-1, 0] < 10.0 and simple[-1, 1] < 10.0
+    assert simple[-1, 0] < simple[0, 0] / 4
+
+
+def test_stability_on_the_airfoil():
+    mesh = read_mesh(DATA / "n0012_113-33.su2")
+    stable = _run(mesh, _airfoil_select, 8, stable=True)
+    simple = _run(mesh, _airfoil_select, 8, stable=False)
+    # Parametric domain: stable keeps 45 deg every round, simple halves it each round.
+    assert stable[:, 1].min() >= 44.9
+    assert simple[-1, 1] < 1.0
+    # Physical space: the C-grid's boundary layer (aspect ratio ~9000) makes the first
+    # y tiny; the stable rounds then keep a bound that does not depend on the round.
+    assert stable[-4:, 0].min() >= 0.4 * stable[0, 0]
+    assert np.ptp(stable[-3:, 0]) <= 0.05 * stable[-1, 0]
+
+
+def test_regions_open_and_freeze():
+    """A region touched by S opens into the 2 x 2 grid; one far away stays frozen."""
+    mesh = grid(6, 6)
+    topo = quad_topology(mesh.p, mesh.t)
+    # First round: two y's, far apart.
+    out = refine_stable(mesh, [topo.face_edges[0, 0], topo.face_edges[1, 0]], c=0.5)
+    regions = out.regions
+    assert regions.n_regions >= 1
+    m2 = out.mesh
+    t2 = quad_topology(m2.p, m2.t)
+    a_face = regions.faces[0, 0]
+    e = t2.face_edges[0, a_face]
+    problem = formulate_stable(m2, [e], c=0.5, history=out.history, regions=regions)
+    assert problem.state[0] == OPEN
+    sol = solve_stable_tjoin(problem)
+    assert sol.opened[0]
+    assert sol.split[problem.region_edges[0, [0, 1]]].all()
+    nxt = apply_stable(m2, sol, history=out.history)
+    validate_refinement(nxt.refined, reference=m2, mandatory_pairs=t2.edges[:, [e]].T)
+    # Faces are parametric squares or children of the grid.
+    assert parametric_squares(nxt.history.param).sum() > 0
+    # Forbidding a long edge of a region that must open is infeasible.
+    from fem_adapt.errors import InfeasibleRefinementError
+
+    with pytest.raises(InfeasibleRefinementError, match="y-regions must open"):
+        formulate_stable(
+            m2,
+            [e],
+            c=0.5,
+            history=out.history,
+            regions=regions,
+            forbid=[problem.region_edges[0, 0]],
+        )
+    # Frozen by a forbidden long edge when nothing forces it open.
+    far = formulate_stable(
+        m2,
+        [t2.face_edges[2, m2.t.shape[1] - 1]],
+        c=0.5,
+        history=out.history,
+        regions=regions,
+        forbid=[problem.region_edges[0, 0]],
+    )
+    assert far.state[0] == FROZEN
+
+
+def test_no_y_in_faces_that_are_not_parametric_squares():
+    from fem_adapt.formulation import indicators
+
+    mesh = grid(4, 4)
+    topo = quad_topology(mesh.p, mesh.t)
+    # Split one strip 1-to-2: its children are 1 x 1/2 rectangles in the parametric square.
+    strip = topo.strips[topo.face_edges[0, 5]]
+    first = refine_stable(mesh, np.flatnonzero(topo.strips == strip), c=1.0)
+    squares = parametric_squares(first.history.param)
+    assert 0 < (~squares).sum() < squares.size
+    t2 = quad_topology(first.mesh.p, first.mesh.t)
+    # Two adjacent edges of a thin face: a y there would be cheapest with c = 0.
+    thin = int(np.flatnonzero(~squares)[0])
+    split = t2.face_edges[:2, thin]
+    simple = solve(formulate(t2, split, c=0.0))
+    assert indicators(t2, simple.split)[:, thin].any()
+    problem = formulate_stable(
+        first.mesh, split, c=0.0, history=first.history, regions=first.regions
+    )
+    assert not problem.base.allow_y[~squares].any()
+    sol = solve_stable_tjoin(problem)
+    assert not indicators(t2, sol.split)[:, ~squares].any()
+    assert sol.objective > simple.objective
+
+
+def test_save_load_refine_again_is_identical(tmp_path):
+    mesh = jittered_grid(6, 5, seed=3)
+    history, regions = None, None
+    for k in range(2):
+        topo = quad_topology(mesh.p, mesh.t)
+        mid = topo.p[:, topo.edges].mean(axis=1)
+        out = refine_stable(
+            mesh,
+            np.hypot(mid[0] - 0.4, mid[1] - 0.4) < 0.25 / (k + 1),
+            c=1.0,
+            history=history,
+            regions=regions,
+        )
+        mesh, history, regions = out.mesh, out.history, out.regions
+    path = tmp_path / "state.vtu"
+    save_state(path, mesh, history, regions)
+    mesh2, history2, regions2 = load_state(path)
+    np.testing.assert_array_equal(mesh2.t, mesh.t)
+    np.testing.assert_array_equal(mesh2.p, mesh.p)
+    np.testing.assert_array_equal(history2.param, history.param)
+    np.testing.assert_array_equal(regions2.faces, regions.faces)
+    np.testing.assert_array_equal(regions2.vertices, regions.vertices)
+    topo = quad_topology(mesh.p, mesh.t)
+    mid = topo.p[:, topo.edges].mean(axis=1)
+    split = np.hypot(mid[0] - 0.4, mid[1] - 0.4) < 0.1
+    direct = refine_stable(mesh, split, c=1.0, history=history, regions=regions)
+    again = refine_stable(mesh2, split, c=1.0, history=history2, regions=regions2)
+    np.testing.assert_array_equal(direct.mesh.t, again.mesh.t)
+    np.testing.assert_array_equal(direct.mesh.p, again.mesh.p)
+    np.testing.assert_array_equal(direct.regions.faces, again.regions.faces)
+    assert direct.refined.solution.objective == again.refined.solution.objective
+
+
+def test_cli_rounds_stable_and_simple(tmp_path):
+    src = tmp_path / "in.vtu"
+    from fem_adapt.io import write_mesh
+
+    write_mesh(src, grid(8, 8))
+    out = tmp_path / "out.vtu"
+    stats = tmp_path / "stats.json"
+    expr = "(y < 1e-9) & (x > 0.3) & (x < 0.6)"
+    code = main(
+        [
+            "refine",
+            str(src),
+            "-o",
+            str(out),
+            "--split-where",
+            expr,
+            "--rounds",
+            "4",
+            "--stats-json",
+            str(stats),
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    rounds = json.loads(stats.read_text())
+    assert [r["round"] for r in rounds] == [1, 2, 3, 4]
+    assert all(r["formulation"] == "stable" for r in rounds)
+    assert min(r["min_angle_deg"] for r in rounds) >= 44.9
+    for k in range(1, 5):
+        assert (tmp_path / f"out_round{k}.vtu").exists()
+    mesh, history, regions = load_state(out)
+    assert mesh.t.shape[1] == rounds[-1]["faces"]
+    simple = tmp_path / "simple.json"
+    code = main(
+        [
+            "refine",
+            str(src),
+            "-o",
+            str(tmp_path / "s.vtu"),
+            "--split-where",
+            expr,
+            "--rounds",
+            "4",
+            "--simple",
+            "--stats-json",
+            str(simple),
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    angles = [r["min_angle_deg"] for r in json.loads(simple.read_text())]
+    assert angles[-1] < 10.0
+    # --split-edges cannot be re-evaluated on refined meshes.
+    edges = tmp_path / "e.txt"
+    edges.write_text("0 1\n")
+    assert (
+        main(
+            [
+                "refine",
+                str(src),
+                "-o",
+                str(tmp_path / "x.vtu"),
+                "--split-edges",
+                str(edges),
+                "--rounds",
+                "2",
+            ]
+        )
+        == 2
+    )
+    assert not (tmp_path / "x.vtu").exists()
+
+
+def test_stable_round_on_mesh_report():
+    mesh, inner = annulus(12, 4)
+    topo = quad_topology(mesh.p, mesh.t)
+    out = refine_stable(mesh, topo.edge_ids(inner), c=1.0)
+    out2 = refine_stable(
+        out.mesh,
+        quad_topology(out.mesh.p, out.mesh.t).boundary,
+        c=1.0,
+        history=out.history,
+        regions=out.regions,
+    )
+    rep = mesh_report(out2.mesh)
+    assert rep.faces == out2.mesh.t.shape[1]
+    assert rep.min_angle_deg > 20
