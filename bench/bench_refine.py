@@ -25,17 +25,16 @@ HERE = Path(__file__).parent
 AIRFOIL = HERE.parent / "tests" / "data" / "n0012_113-33.su2"
 
 
-def circle_crossing(mesh, centre=(0.5, 0.5), radius=0.2) -> np.ndarray:
+def circle_crossing(topo, centre=(0.5, 0.5), radius=0.2) -> np.ndarray:
     """Edges whose endpoints lie on both sides of a circle (the design note's S)."""
-    p = mesh.p
+    p = topo.p
     inside = np.hypot(p[0] - centre[0], p[1] - centre[1]) < radius
-    topo_edges = mesh.facets
-    return np.flatnonzero(inside[topo_edges[0]] != inside[topo_edges[1]])
+    return np.flatnonzero(inside[topo.edges[0]] != inside[topo.edges[1]])
 
 
-def airfoil_band(mesh, width: float) -> np.ndarray:
+def airfoil_band(topo, width: float) -> np.ndarray:
     """Edges with a midpoint within ``width`` of the chord line, near the airfoil."""
-    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    mid = topo.p[:, topo.edges].mean(axis=1)
     return np.flatnonzero((mid[0] > -0.05) & (mid[0] < 1.05) & (np.abs(mid[1]) < width))
 
 
@@ -49,7 +48,7 @@ def run_case(name, mesh, split_fn, c, milp_limit):
     """Time one refinement; the MIP runs on the same problem up to 2e4 quads."""
     t0 = time.perf_counter()
     topo = quad_topology(mesh.p, mesh.t)
-    split = split_fn(mesh)
+    split = split_fn(topo)
     problem = formulate(topo, split, c=c)
     t_form = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -124,12 +123,12 @@ def main(argv=None) -> int:
     levels = [0, 1, 2] + ([] if args.quick else [3, 4])
     for k in levels:
         mesh = refine_uniform(airfoil, k)
-        cases.append((f"airfoil x{4**k}", mesh, lambda m: airfoil_band(m, 0.02)))
+        cases.append((f"airfoil x{4**k}", mesh, lambda topo: airfoil_band(topo, 0.02)))
 
     # The paper's hard instance, scaled to 1e4 quads: one odd boundary loop, c = 1.
     cyl, inner = annulus(101, 99)
     inner_edges = quad_topology(cyl.p, cyl.t).edge_ids(inner)
-    cases.append(("cylinder 101x99", cyl, lambda m: inner_edges, 1.0))
+    cases.append(("cylinder 101x99", cyl, lambda topo: inner_edges, 1.0))
 
     # Import and warm up the matching library outside the timings.
     warm = grid(4, 4)

@@ -12,7 +12,7 @@ Usage::
                                  [--theta T] [--marking {doerfler,maximum}]
                                  [--estimator {residual,kelly,zz}] [--isotropic]
                                  [--ratio R] [-c C] [--y-faces {square,all}]
-                                 [--resume] [--no-meshes] [-v] [--quiet]
+                                 [--stable] [--resume] [--no-meshes] [-v] [--quiet]
     fem-adapt --version
 
 ``run`` runs the adaptive loop (:func:`fem_adapt.adapt.adapt`) on a case of the
@@ -298,6 +298,11 @@ def _add_run(sub, common) -> None:
         "parametrisation)",
     )
     run.add_argument(
+        "--stable",
+        action="store_true",
+        help="stable refinement (paper Problem 13) instead of the simple formulation",
+    )
+    run.add_argument(
         "--resume", action="store_true", help="continue from the last complete round in DIR"
     )
     run.add_argument("--no-meshes", action="store_true", help="do not write round_XXX.vtu")
@@ -516,6 +521,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                     regions=regions,
                     method=args.solver,
                     time_limit=args.time_limit,
+                    topology=topo,
                 )
                 refined, solution = out.refined, out.refined.solution
                 next_regions = out.regions
@@ -650,6 +656,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         uniform=args.uniform,
         c=args.c,
         y_faces=args.y_faces,
+        refine="stable" if args.stable else "simple",
         tol=args.tol,
         rounds=args.rounds,
         max_elements=args.max_elements,
@@ -660,7 +667,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         write_meshes=not args.no_meshes,
         progress=None if not args.quiet else False,
     )
-    mode = "uniform" if args.uniform else "adaptive"
+    mode = "uniform" if args.uniform else ("adaptive, stable" if args.stable else "adaptive")
     title = f"{case.name}, {args.element}, {mode}"
     plot = plot_convergence(result.rows, out / "convergence.png", title=title)
     if not args.quiet:

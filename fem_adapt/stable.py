@@ -43,7 +43,7 @@ from .formulation import RefinementProblem, formulate, indicators
 from .milp import RowBuilder
 from .stripgraph import TURN, StripGraph
 from .tjoin import _Unmatchable, min_tjoin
-from .topology import QuadTopology
+from .topology import QuadTopology, sub_topology
 
 __all__ = [
     "YRegions",
@@ -636,9 +636,11 @@ def _stable_graph(
     base = problem.base
     topo = base.topology
     m, r = topo.n_faces, problem.n_regions
-    b_node = 2 * m
+    # Face nodes, then ten nodes per region, then the boundary node (last, as the
+    # solver expects).
+    b_node = 2 * m + 10 * r
     n_nodes = 2 * m + 1 + 10 * r
-    rbase = 2 * m + 1 + 10 * np.arange(r)
+    rbase = 2 * m + 10 * np.arange(r)
     mandatory = base.mandatory.copy()
     forbidden = base.forbidden.copy()
     re = problem.region_edges
@@ -748,7 +750,7 @@ def _stable_graph(
     node_face = np.arange(n_nodes) // 2
     node_face[b_node] = -1
     if r:
-        node_face[2 * m + 1 :] = np.repeat(problem.regions.faces[:, 0], 10)
+        node_face[2 * m : b_node] = np.repeat(problem.regions.faces[:, 0], 10)
     g = StripGraph(
         n_nodes=n_nodes,
         u=u[keep],
@@ -759,30 +761,7 @@ def _stable_graph(
         odd=odd_m,
         node_face=node_face,
     )
-    # The boundary node must be last for the solver: move it.
-    g = _boundary_last(g, b_node)
     return g, np.concatenate(regs)[keep], constant
-
-
-def _boundary_last(g: StripGraph, b_node: int) -> StripGraph:
-    n = g.n_nodes
-    perm = np.arange(n)
-    perm[b_node] = n - 1
-    perm[b_node + 1 :] = np.arange(b_node, n - 1)
-    odd = np.zeros(n, dtype=bool)
-    odd[perm] = g.odd
-    nf = np.empty(n, dtype=np.int64)
-    nf[perm] = g.node_face
-    return StripGraph(
-        n_nodes=n,
-        u=perm[g.u],
-        v=perm[g.v],
-        weight=g.weight,
-        label=g.label,
-        face=g.face,
-        odd=odd,
-        node_face=nf,
-    )
 
 
 def _relaxation(problem: StableProblem, state: np.ndarray, backend: str):
@@ -1095,22 +1074,27 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     topo = prob.topology
     p, t = topo.p, topo.t
     m, n = topo.n_faces, topo.n_vertices
-    hist = history if history is not None else MeshHistory.identity(p, t)
     regions = prob.regions
     opened = np.flatnonzero(solution.opened)
+    if history is None and opened.size:
+        history = MeshHistory.identity(p, t)
+    hist = history
     in_open = np.zeros(m, dtype=bool)
     in_open[regions.faces[opened].ravel()] = True
     sub_faces = np.flatnonzero(~in_open)
 
     # Outside the opened regions: the ordinary templates.
-    topo_sub = quad_topology_unchecked(p, t[:, sub_faces])
-    sub_to_cur = topo.edge_ids(topo_sub.edges.T)
+    if sub_faces.size == m:
+        topo_sub, sub_to_cur = topo, np.arange(topo.n_edges)
+        hist_sub = history  # None keeps the fast path for an original mesh
+    else:
+        topo_sub, sub_to_cur = sub_topology(topo, sub_faces)
+        hist_sub = MeshHistory(
+            origin=hist.origin[sub_faces],
+            param=hist.param[:, :, sub_faces],
+            origin_corners=hist.origin_corners[:, :, sub_faces],
+        )
     split_sub = solution.split[sub_to_cur]
-    hist_sub = MeshHistory(
-        origin=hist.origin[sub_faces],
-        param=hist.param[:, :, sub_faces],
-        origin_corners=hist.origin_corners[:, :, sub_faces],
-    )
     out1 = apply_refinement(
         _Bare(p, t[:, sub_faces]), _plain_solution(topo_sub, split_sub), history=hist_sub
     )
@@ -1281,6 +1265,7 @@ def refine_stable(
     no_y=None,
     method: str = "auto",
     time_limit: float = 60.0,
+    topology: QuadTopology | None = None,
 ) -> StableRefinedMesh:
     """Formulate, solve and apply one stable round.
 
@@ -1291,8 +1276,11 @@ def refine_stable(
         ``.regions`` for the next round: pass ``history=out.history,
         regions=out.regions`` with ``out.mesh``.
     """
+    from .formulation import as_topology
+
+    topo = topology if topology is not None else as_topology(mesh)
     problem = formulate_stable(
-        mesh, split, c=c, forbid=forbid, no_y=no_y, history=history, regions=regions
+        topo, split, c=c, forbid=forbid, no_y=no_y, history=history, regions=regions
     )
     solution = solve_stable(problem, method, time_limit=time_limit)
     return apply_stable(mesh, solution, history=history)

@@ -292,3 +292,64 @@ def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTo
         strips=strips,
         n_strips=int(n_strips),
     )
+
+
+def sub_topology(topo: QuadTopology, faces: np.ndarray) -> tuple[QuadTopology, np.ndarray]:
+    """Topology of a subset of the cells (same points), without recomputing edges.
+
+    Parameters
+    ----------
+    topo : QuadTopology
+    faces : (K,) int array, increasing
+        The cells to keep.
+
+    Returns
+    -------
+    sub : QuadTopology
+        Edges in the same (sorted) order as in ``topo``.
+    edge_ids : (E',) int array
+        The id in ``topo`` of each edge of ``sub``.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    m = topo.n_faces
+    new_face = np.full(m, -1, dtype=np.int64)
+    new_face[faces] = np.arange(faces.size)
+    f0, f1 = topo.edge_faces
+    k0, k1 = topo.edge_local
+    in0 = new_face[f0] >= 0
+    in1 = (f1 >= 0) & (new_face[np.maximum(f1, 0)] >= 0)
+    edge_ids = np.flatnonzero(in0 | in1)
+    emap = np.full(topo.n_edges, -1, dtype=np.int64)
+    emap[edge_ids] = np.arange(edge_ids.size)
+    a0, a1, b0, b1 = in0[edge_ids], in1[edge_ids], f0[edge_ids], f1[edge_ids]
+    both = a0 & a1
+    first = np.where(a0, new_face[b0], new_face[np.maximum(b1, 0)])
+    second = np.where(both, new_face[np.maximum(b1, 0)], -1)
+    local0 = np.where(a0, k0[edge_ids], k1[edge_ids])
+    local1 = np.where(both, k1[edge_ids], -1)
+    face_edges = emap[topo.face_edges[:, faces]]
+    n_edges = edge_ids.size
+    links = np.concatenate([face_edges[[0, 2]], face_edges[[1, 3]]], axis=1)
+    graph = coo_matrix(
+        (np.ones(links.shape[1], dtype=np.int8), (links[0], links[1])), shape=(n_edges, n_edges)
+    )
+    n_strips, strips = connected_components(graph, directed=False)
+    t = np.ascontiguousarray(topo.t[:, faces])
+    edges = np.ascontiguousarray(topo.edges[:, edge_ids])
+    edge_faces = np.vstack([first, second])
+    edge_local = np.vstack([local0, local1])
+    boundary = ~both
+    _frozen(t, edges, face_edges, edge_faces, edge_local, boundary, strips)
+    sub = QuadTopology(
+        p=topo.p,
+        t=t,
+        edges=edges,
+        face_edges=face_edges,
+        edge_faces=edge_faces,
+        edge_local=edge_local,
+        boundary=boundary,
+        orientation=topo.orientation,
+        strips=strips,
+        n_strips=int(n_strips),
+    )
+    return sub, edge_ids

@@ -1,0 +1,139 @@
+"""Stable-round benchmark: stable vs simple rounds on the same meshes, T-join vs MIP.
+
+Run ``python bench/bench_stable.py`` (``--quick`` for sizes up to 1e5). Each round
+refines the same fixed region (S re-evaluated on the refined mesh), times a full
+stable round (formulate + solve + apply) and a full simple round on the same mesh
+side by side, and, up to 2e4 quads, the stable MIP on the same problem. Writes
+``bench/RESULTS_stable.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fem_adapt import formulate, quad_topology, solve
+from fem_adapt.meshes import grid
+from fem_adapt.stable import apply_stable, formulate_stable, solve_stable_milp, solve_stable_tjoin
+from fem_adapt.templates import apply_refinement
+
+HERE = Path(__file__).parent
+
+
+def boundary_segment(topo):
+    """Bottom boundary edges with 0.3 < x < 0.6: a fixed feature refined every round."""
+    mid = topo.p[:, topo.edges].mean(axis=1)
+    return topo.boundary & (mid[1] < 1e-12) & (mid[0] > 0.3) & (mid[0] < 0.6)
+
+
+def circle_rim(topo):
+    """Edges crossing a fixed circle: a moving front of refinement, many y-regions."""
+    inside = np.hypot(topo.p[0] - 0.37, topo.p[1] - 0.41) < 0.2
+    return inside[topo.edges[0]] != inside[topo.edges[1]]
+
+
+def run(name, n, select, rounds, c, milp_limit, rows):
+    mesh = grid(n, n)
+    history, regions = None, None
+    for k in range(1, rounds + 1):
+        t0 = time.perf_counter()
+        topo = quad_topology(mesh.p, mesh.t)
+        split = select(topo)
+        problem = formulate_stable(topo, split, c=c, history=history, regions=regions)
+        t1 = time.perf_counter()
+        sol = solve_stable_tjoin(problem, time_limit=60.0)
+        t2 = time.perf_counter()
+        out = apply_stable(mesh, sol, history=history)
+        t3 = time.perf_counter()
+        # A simple round of the same mesh and S, timed the same way.
+        s0 = time.perf_counter()
+        topo_s = quad_topology(mesh.p, mesh.t)
+        simple = solve(formulate(topo_s, select(topo_s), c=c), "tjoin")
+        apply_refinement(mesh, simple, history=history)
+        s1 = time.perf_counter()
+        row = {
+            "case": name,
+            "round": k,
+            "quads": topo.n_faces,
+            "regions": problem.n_regions,
+            "opened": int(sol.opened.sum()),
+            "nodes": sol.nodes,
+            "optimal": sol.optimal,
+            "gap": sol.gap,
+            "stable_s": t3 - t0,
+            "solve_s": t2 - t1,
+            "simple_s": s1 - s0,
+            "ratio": (t3 - t0) / (s1 - s0),
+            "objective": sol.objective,
+            "faces_out": out.mesh.t.shape[1],
+            "y": sol.n_y,
+            "milp_s": None,
+            "milp_obj": None,
+        }
+        if milp_limit and topo.n_faces <= 20000:
+            ref = solve_stable_milp(problem, time_limit=milp_limit)
+            row["milp_s"] = ref.seconds if ref.optimal else float("inf")
+            row["milp_obj"] = ref.objective
+        rows.append(row)
+        print(
+            f"{name} round {k}: {topo.n_faces} quads, stable {row['stable_s']:.3f} s, "
+            f"simple {row['simple_s']:.3f} s, nodes {sol.nodes}",
+            flush=True,
+        )
+        mesh, history, regions = out.mesh, out.history, out.regions
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--milp-limit", type=float, default=60.0)
+    ap.add_argument("--out", type=Path, default=HERE / "RESULTS_stable.md")
+    args = ap.parse_args(argv)
+    solve(formulate(grid(4, 4), [0], c=1.0), "tjoin")  # warm up imports
+    rows: list[dict] = []
+    sizes = [100, 316] + ([] if args.quick else [1000])
+    for n in sizes:
+        run(f"grid {n}x{n} segment", n, boundary_segment, 4, 1.0, args.milp_limit, rows)
+    run("grid 100x100 circle rim", 100, circle_rim, 3, 1.0, args.milp_limit, rows)
+    header = (
+        "| case | round | quads | y-regions | opened | B&B nodes | optimal (gap) | "
+        "stable round s | of which solve s | simple round s | stable/simple | "
+        "objective (tjoin / milp) | milp s | faces out | y |"
+    )
+    lines = [header, "|" + "---|" * 15]
+    for r in rows:
+        milp_s = (
+            "-"
+            if r["milp_s"] is None
+            else ("> limit" if not np.isfinite(r["milp_s"]) else f"{r['milp_s']:.2f}")
+        )
+        milp_obj = "-" if r["milp_obj"] is None else f"{r['milp_obj']:.0f}"
+        lines.append(
+            f"| {r['case']} | {r['round']} | {r['quads']} | {r['regions']} | {r['opened']} | "
+            f"{r['nodes']} | {'yes' if r['optimal'] else 'no'} ({100 * r['gap']:.2f}%) | "
+            f"{r['stable_s']:.3f} | {r['solve_s']:.3f} | {r['simple_s']:.3f} | "
+            f"{r['ratio']:.2f} | {r['objective']:.0f} / {milp_obj} | {milp_s} | "
+            f"{r['faces_out']} | {r['y']} |"
+        )
+    table = "\n".join(lines)
+    print(table)
+    args.out.write_text(
+        "# Stable refinement benchmark\n\n"
+        f"`python bench/bench_stable.py` on {platform.machine()}, Python "
+        f"{platform.python_version()}, {time.strftime('%Y-%m-%d')}. c = 1. 'segment': the "
+        "bottom boundary edges with 0.3 < x < 0.6, re-evaluated each round; 'circle rim': "
+        "the edges crossing a fixed circle. Stable and simple rounds run on the same mesh "
+        "one after the other; the MIP (HiGHS, gap 0, "
+        f"{args.milp_limit:.0f} s limit) solves the same stable problem up to 2e4 quads.\n\n"
+        + table
+        + "\n"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
