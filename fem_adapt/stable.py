@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import logging
 import time
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -624,31 +625,23 @@ LABEL_X = -3
 LABEL_LAMBDA = -4
 
 
-def _stable_graph(
-    problem: StableProblem, state: np.ndarray
-) -> tuple[StripGraph, np.ndarray, float]:
-    """Strip graph of the relaxation for region states ``state`` (FROZEN/FREE/OPEN).
+_GRAPH_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
-    Returns the graph, the region of each graph edge (-1 outside regions) and the
-    constant to add to the T-join weight (``|S|`` minus the credits of the
-    negative lambda edges, which are chosen by default and flipped).
-    """
+
+def _graph_base(problem: StableProblem) -> dict:
+    """The state-independent part of the relaxation graph, computed once per problem."""
+    cached = _GRAPH_CACHE.get(problem)
+    if cached is not None:
+        return cached
     base = problem.base
     topo = base.topology
     m, r = topo.n_faces, problem.n_regions
     # Face nodes, then ten nodes per region, then the boundary node (last, as the
     # solver expects).
     b_node = 2 * m + 10 * r
-    n_nodes = 2 * m + 1 + 10 * r
+    n_nodes = b_node + 1
     rbase = 2 * m + 10 * np.arange(r)
-    mandatory = base.mandatory.copy()
-    forbidden = base.forbidden.copy()
     re = problem.region_edges
-    open_ = state == OPEN
-    frozen = state == FROZEN
-    if r:
-        mandatory[re[open_][:, [LONG1, LONG2]].ravel()] = True
-        forbidden[re[frozen].ravel()] = True
     f0, f1 = topo.edge_faces
     k0, k1 = topo.edge_local
     node0 = 2 * f0 + k0 % 2
@@ -683,31 +676,72 @@ def _stable_graph(
         # Keep the boundary node second.
         swap = node0 == b_node
         node0, node1 = np.where(swap, node1, node0), np.where(swap, node0, node1)
-    odd = np.zeros(n_nodes, dtype=bool)
-    par = np.bincount(node0[mandatory], minlength=n_nodes) + np.bincount(
-        node1[mandatory], minlength=n_nodes
-    )
-    odd[:] = par % 2 == 1
-    free_e = np.flatnonzero(~mandatory & ~forbidden)
-    us = [node0[free_e]]
-    vs = [node1[free_e]]
-    ws = [np.ones(free_e.size)]
-    ls = [free_e]
-    regs = [edge_region[free_e]]
     faces_turn = np.flatnonzero(base.allow_y & (base.face_costs > 0))
-    us.append(2 * faces_turn)
-    vs.append(2 * faces_turn + 1)
-    ws.append(base.face_costs[faces_turn])
-    ls.append(np.full(faces_turn.size, TURN))
-    regs.append(np.full(faces_turn.size, -1))
     # Zero-cost turns: contract (merge the face's two nodes) as the plain graph does.
     zero = np.flatnonzero(base.allow_y & (base.face_costs == 0))
     merge = np.arange(n_nodes)
     merge[2 * zero + 1] = 2 * zero
+    node_face = np.arange(n_nodes) // 2
+    node_face[b_node] = -1
+    if r:
+        node_face[2 * m : b_node] = np.repeat(problem.regions.faces[:, 0], 10)
+    cached = {
+        "b_node": b_node,
+        "n_nodes": n_nodes,
+        "rbase": rbase,
+        "node0": merge[node0],
+        "node1": merge[node1],
+        "edge_region": edge_region,
+        "turn_u": merge[2 * faces_turn],
+        "turn_v": merge[2 * faces_turn + 1],
+        "turn_w": base.face_costs[faces_turn],
+        "merge": merge,
+        "node_face": node_face,
+    }
+    _GRAPH_CACHE[problem] = cached
+    return cached
+
+
+def _stable_graph(
+    problem: StableProblem, state: np.ndarray
+) -> tuple[StripGraph, np.ndarray, float]:
+    """Strip graph of the relaxation for region states ``state`` (FROZEN/FREE/OPEN).
+
+    Returns the graph, the region of each graph edge (-1 outside regions) and the
+    constant to add to the T-join weight (``|S|`` minus the credits of the
+    negative lambda edges, which are chosen by default and flipped).
+    """
+    gb = _graph_base(problem)
+    base = problem.base
+    r = problem.n_regions
+    n_nodes, b_node, rbase = gb["n_nodes"], gb["b_node"], gb["rbase"]
+    node0, node1, merge = gb["node0"], gb["node1"], gb["merge"].copy()
+    mandatory = base.mandatory
+    forbidden = base.forbidden
+    re = problem.region_edges
+    if r and (state != FREE).any():
+        mandatory = mandatory.copy()
+        forbidden = forbidden.copy()
+        mandatory[re[state == OPEN][:, [LONG1, LONG2]].ravel()] = True
+        forbidden[re[state == FROZEN].ravel()] = True
+    ends = np.concatenate([node0[mandatory], node1[mandatory]])
+    free_e = np.flatnonzero(~mandatory & ~forbidden)
+    us = [node0[free_e], gb["turn_u"]]
+    vs = [node1[free_e], gb["turn_v"]]
+    ws = [np.ones(free_e.size), gb["turn_w"]]
+    ls = [free_e, np.full(gb["turn_u"].size, TURN)]
+    regs = [gb["edge_region"][free_e], np.full(gb["turn_u"].size, -1)]
     active = np.flatnonzero(state != FROZEN)
+    flips = []
     if active.size:
         rb = rbase[active]
         cr = problem.region_cost[active]
+        # Grid cells' zero-cost turns and c = 0 lambda edges merge their two nodes.
+        for j in range(4):
+            z = problem.grid_allow_y[active, j] & (cr == 0)
+            merge[rb[z] + 2 * j + 1] = rb[z] + 2 * j
+        pos = cr > 0
+        merge[rb[~pos] + 9] = rb[~pos] + 8
         # Grid inner edges (c, L1): G2_1 - G3_0 and (c, L2): G0_0 - G3_1.
         for a, b in ((5, 6), (0, 7)):
             us.append(rb + a)
@@ -722,44 +756,35 @@ def _stable_graph(
             ws.append(cr[ok])
             ls.append(np.full(int(ok.sum()), TURN))
             regs.append(active[ok])
-            z = problem.grid_allow_y[active, j] & (cr == 0)
-            merge[rb[z] + 2 * j + 1] = rb[z] + 2 * j
         # The lambda edge weighs -c: take it by default (flip its ends' parity) and
         # let the T-join drop it at cost +c.
-        pos = cr > 0
         us.append(rb[pos] + 8)
         vs.append(rb[pos] + 9)
         ws.append(cr[pos])
         ls.append(np.full(int(pos.sum()), LABEL_LAMBDA))
         regs.append(active[pos])
-        odd[rb[pos] + 8] ^= True
-        odd[rb[pos] + 9] ^= True
-        # c = 0: the lambda edge weighs 0, so its two nodes merge.
-        merge[rb[~pos] + 9] = rb[~pos] + 8
+        flips = [rb[pos] + 8, rb[pos] + 9]
         constant = float(mandatory.sum()) - float(cr.sum())
     else:
         constant = float(mandatory.sum())
+    # Region nodes were not merged in the cache; apply this state's merges to all ends.
     u = merge[np.concatenate(us)]
     v = merge[np.concatenate(vs)]
-    odd_m = np.zeros(n_nodes, dtype=bool)
-    np.logical_xor.at(odd_m, merge, odd)
-    odd_m[b_node] = False
+    parity = np.bincount(merge[np.concatenate([ends, *flips])], minlength=n_nodes)
+    odd = parity % 2 == 1
+    odd[b_node] = False
     keep = u != v
     swap = u == b_node
     u, v = np.where(swap, v, u), np.where(swap, u, v)
-    node_face = np.arange(n_nodes) // 2
-    node_face[b_node] = -1
-    if r:
-        node_face[2 * m : b_node] = np.repeat(problem.regions.faces[:, 0], 10)
     g = StripGraph(
         n_nodes=n_nodes,
         u=u[keep],
         v=v[keep],
         weight=np.concatenate(ws)[keep],
         label=np.concatenate(ls)[keep],
-        face=np.zeros(int(keep.sum()), dtype=np.int64),
-        odd=odd_m,
-        node_face=node_face,
+        face=np.empty(0, dtype=np.int64),
+        odd=odd,
+        node_face=gb["node_face"],
     )
     return g, np.concatenate(regs)[keep], constant
 
