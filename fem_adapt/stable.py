@@ -846,6 +846,24 @@ def solve_stable_tjoin(
     nodes = 0
     counter = 0
     limited = False
+    # Two quick dives give the first incumbents: fix every violating region open,
+    # or every one frozen, until no region violates. Neither is part of the proof.
+    for fix in (OPEN, FROZEN):
+        state = problem.state.copy()
+        for _ in range(max(1, r)):
+            if nodes >= node_limit // 4:
+                break
+            nodes += 1
+            try:
+                split, opened, x, value, touched, _ = _relaxation(problem, state, backend)
+            except _Unmatchable:
+                break
+            if not touched.any():
+                if value < best_value - 1e-9:
+                    best_value, best = value, (split, opened, x)
+                break
+            state[touched] = fix
+    root = True
     while dive or heap:
         if nodes >= node_limit or time.perf_counter() - start > time_limit:
             limited = True
@@ -860,12 +878,13 @@ def solve_stable_tjoin(
         try:
             split, opened, x, value, touched, _ = _relaxation(problem, state, backend)
         except _Unmatchable:
-            if nodes == 1:
+            if root:
                 raise InfeasibleRefinementError(
                     "no stable refinement satisfies the constraints",
                     edges=np.flatnonzero(problem.base.mandatory | problem.base.forbidden),
                 ) from None
             continue
+        root = False
         if value >= best_value - 1e-9:
             continue
         if not touched.any():
