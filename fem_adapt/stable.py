@@ -1112,7 +1112,7 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     """
     from skfem import MeshQuad1
 
-    from .templates import MeshHistory, RefinedMesh, apply_refinement
+    from .templates import MeshHistory, RefinedMesh, apply_refinement, inherit_subdomains
 
     prob = solution.problem
     topo = prob.topology
@@ -1261,13 +1261,7 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
                 ]
             )
             boundaries[name] = np.sort(final_topo.edge_ids(pairs))
-    subdomains = None
-    if getattr(mesh, "subdomains", None) is not None:
-        subdomains = {}
-        for name, cells in mesh.subdomains.items():
-            inside = np.zeros(m, dtype=bool)
-            inside[np.asarray(cells, dtype=np.int64)] = True
-            subdomains[name] = np.flatnonzero(inside[parent])
+    subdomains = inherit_subdomains(getattr(mesh, "subdomains", None), parent, m)
     out_mesh = MeshQuad1(p_out, t_out, _boundaries=boundaries, _subdomains=subdomains)
     out_hist = MeshHistory(origin=origin, param=param, origin_corners=ocorners)
     refined = RefinedMesh(

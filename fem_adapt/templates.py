@@ -408,6 +408,12 @@ class RefinedMesh:
         :data:`Y_TEMPLATES`) the face belongs to in this round, ``-1`` otherwise.
     solution : RefinementSolution
         The solution that was applied.
+    local : (2, 4, M') float array
+        Corners of each output face in its PARENT's reference square ``[0, 1]^2``
+        (``v0=(0,0)``, ``v1=(1,0)``, ``v2=(1,1)``, ``v3=(0,1)`` for the parent's
+        ``t[0..3]``), in the output face's corner order; exact template
+        coordinates, for transferring fields through the parent map. None only
+        for objects built by hand.
     """
 
     mesh: MeshQuad1
@@ -416,6 +422,7 @@ class RefinedMesh:
     template: np.ndarray
     y_region: np.ndarray
     solution: RefinementSolution
+    local: np.ndarray | None = None
 
     @property
     def n_y_regions(self) -> int:
@@ -627,6 +634,7 @@ def apply_refinement(
     # Children share their parent's origin quad.
     corners_out = np.repeat(src.all_corners(), n_children, axis=2)
     template_out = np.empty(n_out, dtype=np.int8)
+    local_out = np.empty((2, 4, n_out))
     has_boundaries = bool(getattr(mesh, "boundaries", None))
     inner_lo: list[np.ndarray] = []
     inner_hi: list[np.ndarray] = []
@@ -647,6 +655,8 @@ def apply_refinement(
             pos = child_start[faces][:, None] + np.arange(nc)  # (F, nc), increasing
             template_out[pos] = tab.code
             pp = None if src.identity else src.param(faces)  # (2, 4, F)
+            # Reference coordinates before composition: the child in its parent.
+            local_out[:, :, pos] = child_ref[:, :, None, :]
             if code == 0:
                 # Unsplit faces are copied: skip the index tables and the composition.
                 t_out[:, pos[:, 0]] = t[:, faces]
@@ -694,18 +704,12 @@ def apply_refinement(
         boundaries = _map_boundaries(
             mesh.boundaries, topo, split, edge_base, n, n_points, inner_lo, inner_hi
         )
-    subdomains = None
-    if getattr(mesh, "subdomains", None) is not None:
-        subdomains = {}
-        for name, cells in mesh.subdomains.items():
-            inside = np.zeros(n_faces, dtype=bool)
-            inside[np.asarray(cells, dtype=np.int64)] = True
-            subdomains[name] = np.flatnonzero(inside[parent])
+    subdomains = inherit_subdomains(getattr(mesh, "subdomains", None), parent, n_faces)
 
     out_history = MeshHistory(
         origin=src.origin(parent), param=param_out, origin_corners=corners_out
     )
-    _freeze(out_history.origin, param_out, corners_out, parent, template_out, y_region)
+    _freeze(out_history.origin, param_out, corners_out, parent, template_out, y_region, local_out)
     out_mesh = MeshQuad1(p_out, t_out, _boundaries=boundaries, _subdomains=subdomains)
     return RefinedMesh(
         mesh=out_mesh,
@@ -714,7 +718,31 @@ def apply_refinement(
         template=template_out,
         y_region=y_region,
         solution=solution,
+        local=local_out,
     )
+
+
+def inherit_subdomains(
+    subdomains: dict | None, parent: np.ndarray, n_faces: int
+) -> dict[str, np.ndarray] | None:
+    """Subdomains of a refined mesh: a child belongs to its parent's subdomains.
+
+    Parameters
+    ----------
+    subdomains : dict name -> (K,) cell indices of the input, or None
+    parent : (M',) int array
+        Input cell of each output cell.
+    n_faces : int
+        Number of input cells.
+    """
+    if subdomains is None:
+        return None
+    out = {}
+    for name, cells in subdomains.items():
+        inside = np.zeros(n_faces, dtype=bool)
+        inside[np.asarray(cells, dtype=np.int64)] = True
+        out[name] = np.flatnonzero(inside[parent])
+    return out
 
 
 def _map_boundaries(
