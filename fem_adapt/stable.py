@@ -789,6 +789,37 @@ def _stable_graph(
     return g, np.concatenate(regs)[keep], constant
 
 
+def _propagate(problem: StableProblem, state: np.ndarray) -> np.ndarray | None:
+    """Fix regions that the other regions' states force; None when they contradict.
+
+    An opened region splits its long edges, which opens every region holding one
+    of them; a frozen region forbids its nine edges, which freezes every region
+    with one of them as a long edge.
+    """
+    if problem.n_regions == 0:
+        return state
+    re = problem.region_edges
+    base = problem.base
+    state = state.copy()
+    while True:
+        split = base.mandatory.copy()
+        split[re[state == OPEN][:, [LONG1, LONG2]].ravel()] = True
+        banned = base.forbidden.copy()
+        banned[re[state == FROZEN].ravel()] = True
+        must_open = split[re[:, :DIAG]].any(axis=1)
+        must_freeze = banned[re[:, [LONG1, LONG2]]].any(axis=1)
+        if (must_open & (must_freeze | (state == FROZEN))).any():
+            return None
+        if (must_freeze & (state == OPEN)).any():
+            return None
+        new = state.copy()
+        new[must_open] = OPEN
+        new[must_freeze] = FROZEN
+        if np.array_equal(new, state):
+            return state
+        state = new
+
+
 def _relaxation(problem: StableProblem, state: np.ndarray, backend: str):
     g, reg, constant = _stable_graph(problem, state)
     used, _, info = min_tjoin(g, backend=backend)
@@ -849,9 +880,9 @@ def solve_stable_tjoin(
     # Two quick dives give the first incumbents: fix every violating region open,
     # or every one frozen, until no region violates. Neither is part of the proof.
     for fix in (OPEN, FROZEN):
-        state = problem.state.copy()
+        state = _propagate(problem, problem.state)
         for _ in range(max(1, r)):
-            if nodes >= node_limit // 4:
+            if state is None or nodes >= node_limit // 4:
                 break
             nodes += 1
             try:
@@ -862,7 +893,9 @@ def solve_stable_tjoin(
                 if value < best_value - 1e-9:
                     best_value, best = value, (split, opened, x)
                 break
+            state = state.copy()
             state[touched] = fix
+            state = _propagate(problem, state)
     root = True
     while dive or heap:
         if nodes >= node_limit or time.perf_counter() - start > time_limit:
@@ -874,6 +907,14 @@ def solve_stable_tjoin(
             lb, _, state = heapq.heappop(heap)
             if lb >= best_value - 1e-9:
                 continue
+        state = _propagate(problem, state)
+        if state is None:
+            if root:
+                raise InfeasibleRefinementError(
+                    "the y-regions' states contradict each other: no stable refinement",
+                    faces=problem.regions.faces.ravel(),
+                )
+            continue
         nodes += 1
         try:
             split, opened, x, value, touched, _ = _relaxation(problem, state, backend)
