@@ -877,6 +877,18 @@ def solve_stable_tjoin(
     nodes = 0
     counter = 0
     limited = False
+    memo: dict[bytes, tuple] = {}
+
+    def relax(state):
+        # The root state starts both dives and the search: solve it once.
+        key = state.tobytes()
+        if key in memo:
+            return memo[key]
+        out = _relaxation(problem, state, backend)
+        if not memo:
+            memo[key] = out
+        return out
+
     # Two quick dives give the first incumbents: fix every violating region open,
     # or every one frozen, until no region violates. Neither is part of the proof.
     for fix in (OPEN, FROZEN):
@@ -884,9 +896,9 @@ def solve_stable_tjoin(
         for _ in range(max(1, r)):
             if state is None or nodes >= node_limit // 4:
                 break
-            nodes += 1
+            nodes += 0 if state.tobytes() in memo else 1
             try:
-                split, opened, x, value, touched, _ = _relaxation(problem, state, backend)
+                split, opened, x, value, touched, _ = relax(state)
             except _Unmatchable:
                 break
             if not touched.any():
@@ -915,9 +927,9 @@ def solve_stable_tjoin(
                     faces=problem.regions.faces.ravel(),
                 )
             continue
-        nodes += 1
+        nodes += 0 if state.tobytes() in memo else 1
         try:
-            split, opened, x, value, touched, _ = _relaxation(problem, state, backend)
+            split, opened, x, value, touched, _ = relax(state)
         except _Unmatchable:
             if root:
                 raise InfeasibleRefinementError(
