@@ -1,0 +1,213 @@
+"""Adaptive loop benchmark: the stages of each round side by side, 1e4 to 1e6 elements.
+
+Run ``python bench/bench_loop.py`` (``--quick``: up to 1e5 elements). It prints
+tables and writes ``bench/RESULTS_loop.md``:
+
+1. **Rounds.** The adaptive Q1 loop on the L-shape (residual estimator, Doerfler
+   0.5, anisotropic marking, direct solver), started from a uniform mesh, with
+   the wall time of solve, estimate, mark, refinement (split into formulate /
+   refinement solve / apply), validation and transfer of every round with at
+   least 1e4 elements; the ratio (refinement + transfer) / solve that the issue
+   targets at <= 25%; and the time per element of each stage (linear growth
+   means a flat column). Once with the default simple refinement (y-faces in
+   parametric squares) and once with the stable one (``--stable-max``).
+2. **DOFs for 1%.** DOFs that adaptive and uniform Q1 need on the L-shape to
+   bring the energy error to 1% of the solution's energy norm: the first round
+   at or below 1%, and the crossing interpolated in log-log between the two
+   rounds around it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+from cases.lshape import make_case  # noqa: E402
+from fem_adapt import apply_refinement, formulate, solve  # noqa: E402
+from fem_adapt.adapt import adapt, square_faces  # noqa: E402
+
+STAGES = ("t_solve", "t_estimate", "t_mark", "t_refine", "t_validate", "t_transfer")
+
+
+class TimedSimple:
+    """The default refinement step, timing formulate / solve / apply per round."""
+
+    def __init__(self, c: float = 1.0):
+        self.c = c
+        self.parts: dict[int, dict[str, float]] = {}
+
+    def __call__(self, mesh, split, history, round):  # noqa: A002
+        t0 = time.perf_counter()
+        problem = formulate(mesh, split, c=self.c, no_y=~square_faces(history, mesh.t.shape[1]))
+        t1 = time.perf_counter()
+        solution = solve(problem)
+        t2 = time.perf_counter()
+        refined = apply_refinement(mesh, solution, history=history)
+        t3 = time.perf_counter()
+        self.parts[round] = {"formulate": t1 - t0, "tjoin": t2 - t1, "apply": t3 - t2}
+        return refined
+
+
+class TimedStable:
+    """The stable refinement step (regions carried in ``previous``), timed per round."""
+
+    def __init__(self, c: float = 1.0):
+        from fem_adapt.stable import apply_stable, formulate_stable, solve_stable
+
+        self.c = c
+        self.parts: dict[int, dict[str, float]] = {}
+        self._f, self._s, self._a = formulate_stable, solve_stable, apply_stable
+
+    def __call__(self, mesh, split, history, round, previous=None):  # noqa: A002
+        regions = getattr(previous, "regions", None)
+        t0 = time.perf_counter()
+        problem = self._f(mesh, split, c=self.c, history=history, regions=regions)
+        t1 = time.perf_counter()
+        solution = self._s(problem)
+        t2 = time.perf_counter()
+        out = self._a(mesh, solution, history=history)
+        t3 = time.perf_counter()
+        self.parts[round] = {"formulate": t1 - t0, "tjoin": t2 - t1, "apply": t3 - t2}
+        return out
+
+
+def run_rounds(refiner, n0: int, max_elements: int):
+    case = make_case("Q1", n=n0)
+    result = adapt(
+        case.problem,
+        case.mesh,
+        rounds=60,
+        max_elements=max_elements,
+        refine=refiner,
+        exact_norm=case.exact_norm,
+    )
+    return result, case
+
+
+def rounds_table(result, parts, min_elements: int) -> list[str]:
+    head = (
+        "| round | elements | DOFs | solve s | estimate s | mark s | refine s (formulate"
+        " + refinement solve + apply) | validate s | transfer s | (refine + transfer) / solve |"
+        " refine us/elem | transfer us/elem | solve us/elem |"
+    )
+    lines = [head, "|" + "---|" * 13]
+    for r in result.rows:
+        if r["elements"] < min_elements or r["t_refine"] is None:
+            continue
+        p = parts.get(r["round"], {})
+        m = r["elements"]
+        ratio = (r["t_refine"] + r["t_transfer"]) / r["t_solve"]
+        lines.append(
+            f"| {r['round']} | {m} | {r['dofs']} | {r['t_solve']:.2f} | {r['t_estimate']:.2f} | "
+            f"{r['t_mark']:.3f} | {r['t_refine']:.2f} ({p.get('formulate', 0):.2f} + "
+            f"{p.get('tjoin', 0):.2f} + {p.get('apply', 0):.2f}) | {r['t_validate']:.2f} | "
+            f"{r['t_transfer']:.2f} | {100 * ratio:.0f}% | {1e6 * r['t_refine'] / m:.1f} | "
+            f"{1e6 * r['t_transfer'] / m:.2f} | {1e6 * r['t_solve'] / m:.1f} |"
+        )
+    return lines
+
+
+def dofs_for(result, norm: float, target: float = 0.01) -> tuple[int | None, float | None]:
+    dofs = result.column("dofs")
+    rel = result.column("error") / norm
+    below = np.flatnonzero(rel <= target)
+    if below.size == 0:
+        return None, None
+    i = int(below[0])
+    if i == 0:
+        return int(dofs[0]), float(dofs[0])
+    # Interpolate log(error) linearly in log(DOFs) between rounds i - 1 and i.
+    x0, x1 = np.log(dofs[i - 1]), np.log(dofs[i])
+    y0, y1 = np.log(rel[i - 1]), np.log(rel[i])
+    x = x0 + (np.log(target) - y0) * (x1 - x0) / (y1 - y0)
+    return int(dofs[i]), float(np.exp(x))
+
+
+def one_percent(quick: bool) -> list[str]:
+    case = make_case("Q1")
+    runs = [
+        ("adaptive Q1 (simple)", dict()),
+        ("adaptive Q1 (stable)", dict(refine="stable")),
+        ("uniform Q1", dict(uniform=True)),
+    ]
+    lines = [
+        "| run | rounds | first round <= 1%: DOFs | interpolated DOFs at 1% | rate |",
+        "|---|---|---|---|---|",
+    ]
+    found = {}
+    for name, kw in runs:
+        # Uniform Q1 passes 1% between 5e4 and 2e5 DOFs.
+        cap = 250_000 if kw.get("uniform") else 60_000
+        result = adapt(case.problem, case.mesh, rounds=40, max_dofs=cap, tol=None, **kw)
+        first, interp = dofs_for(result, case.exact_norm)
+        from fem_adapt.adapt import convergence_rate
+
+        rate = convergence_rate(result.column("dofs"), result.column("error"))
+        found[name] = interp
+        lines.append(
+            f"| {name} | {len(result.rows)} | {first if first else '-'} | "
+            f"{f'{interp:.0f}' if interp else 'not reached'} | {rate:.3f} |"
+        )
+        print(lines[-1], flush=True)
+    a, u = found["adaptive Q1 (simple)"], found["uniform Q1"]
+    if a and u:
+        lines.append("")
+        lines.append(f"Uniform Q1 needs {u / a:.0f}x the DOFs of adaptive Q1 (simple) for 1%.")
+    s = found["adaptive Q1 (stable)"]
+    if s and u:
+        lines.append(f"Uniform Q1 needs {u / s:.0f}x the DOFs of adaptive Q1 (stable) for 1%.")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="up to 1e5 elements")
+    parser.add_argument("--max-elements", type=float, default=1.2e6)
+    parser.add_argument("--stable-max", type=float, default=2.5e5, help="stable runs up to this")
+    parser.add_argument("--out", default=str(HERE / "RESULTS_loop.md"))
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    max_el = int(1e5 if args.quick else args.max_elements)
+    stable_max = int(min(args.stable_max, max_el))
+
+    out = [
+        "# Adaptive loop benchmark",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, Python "
+        f"{platform.python_version()}, numpy {np.__version__}; direct solver: SuperLU "
+        "(scipy), symmetric mode, minimum degree on A^T + A after a lexicographic renumbering.",
+        "",
+        "L-shape, Q1, residual estimator, Doerfler theta = 0.5, anisotropic marking, c = 1,"
+        " from a uniform 3 x 8 x 8 mesh; rounds with at least 1e4 elements. `refine` is the"
+        " refinement step (formulate + refinement solve + apply templates); validation"
+        " (`validate_refinement`) is reported apart.",
+        "",
+    ]
+    for name, refiner, cap in (
+        ("simple refinement (y-configurations in parametric squares)", TimedSimple(), max_el),
+        ("stable refinement (paper Problem 13)", TimedStable(), stable_max),
+    ):
+        print(f"== {name}, up to {cap} elements", flush=True)
+        start = time.perf_counter()
+        result, _ = run_rounds(refiner, 8, cap)
+        total = time.perf_counter() - start
+        table = rounds_table(result, refiner.parts, 10_000)
+        print("\n".join(table), flush=True)
+        out += [f"## Rounds: {name}", "", *table, "", f"Total wall time {total:.0f} s.", ""]
+    print("== DOFs for 1% energy error", flush=True)
+    out += ["## DOFs to reach 1% energy error (L-shape, Q1)", "", *one_percent(args.quick), ""]
+    Path(args.out).write_text("\n".join(out) + "\n", encoding="utf-8")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1159 @@
+"""The adaptive loop: solve, estimate, mark, refine, transfer, and again.
+
+:func:`adapt` drives an FE problem (anything with ``solve(mesh)``, see
+:class:`solvers.base.FEProblem`) through rounds of
+
+1. **solve** on the current mesh,
+2. **estimate** the error per element (and per reference direction),
+3. stop on tolerance or the round limit, else **mark** the edge set S,
+4. **refine** (a pluggable step: by default the optimal 2-refinement
+   ``formulate`` + ``solve`` + ``apply_refinement`` with y-penalty ``c``) and
+   validate the new mesh,
+5. **transfer** the solution to the new mesh through the parent map,
+6. stop when the new mesh exceeds the element or DOF budget.
+
+Every round appends one row to ``history.csv`` / ``history.json`` (columns in
+:data:`COLUMNS` then :data:`EXTRA_COLUMNS`), writes its mesh and fields to
+``round_XXX.vtu`` and its state to ``state/round_XXX.npz``, each atomically
+(temporary file, then :func:`os.replace`). ``adapt(..., out=DIR, resume=True)``
+continues from the last complete round with identical results.
+
+XDMF is not written: meshio needs h5py for it, which the project does not
+depend on; VTU holds the same data.
+"""
+
+from __future__ import annotations
+
+import csv
+import inspect
+import io
+import json
+import logging
+import math
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from skfem import MeshQuad1
+
+from .errors import FemAdaptError, InvalidProblemError
+from .estimate import ESTIMATORS, Indicators
+from .formulation import formulate
+from .mark import Marking, mark
+from .solve import solve as solve_refinement
+from .templates import MeshHistory, RefinedMesh, apply_refinement
+from .transfer import transfer_plan
+from .validate import validate_refinement
+
+__all__ = [
+    "COLUMNS",
+    "EXTRA_COLUMNS",
+    "AdaptError",
+    "AdaptOptions",
+    "AdaptResult",
+    "Case",
+    "adapt",
+    "convergence_rate",
+    "plot_convergence",
+    "simple_refiner",
+    "square_faces",
+    "stable_refiner",
+]
+
+log = logging.getLogger(__name__)
+
+COLUMNS: tuple[str, ...] = (
+    "round",
+    "dofs",
+    "elements",
+    "estimate",
+    "error",
+    "marked_edges",
+    "splits",
+    "y",
+    "min_angle_deg",
+    "t_solve",
+    "t_estimate",
+    "t_mark",
+    "t_refine",
+    "t_transfer",
+)
+"""History columns CI jobs read; keep names and order. Empty where not applicable
+(``error`` without an exact solution; marking and refinement in a round that stops)."""
+
+EXTRA_COLUMNS: tuple[str, ...] = (
+    "vertices",
+    "marked_elements",
+    "relative_error",
+    "efficiency",
+    "t_error",
+    "t_validate",
+    "t_write",
+    "stop",
+)
+"""Further columns: ``relative_error = error / exact_norm``, ``efficiency =
+estimate / error``, ``t_validate`` the validation of the refined mesh (not in
+``t_refine``), ``stop`` names the reason in the last round."""
+
+TIMING_COLUMNS = tuple(c for c in COLUMNS + EXTRA_COLUMNS if c.startswith("t_"))
+
+STAGES = ("solve", "error", "estimate", "mark", "refine", "validate", "transfer", "write", "resume")
+
+
+class AdaptError(FemAdaptError, RuntimeError):
+    """A stage of the adaptive loop failed.
+
+    Attributes
+    ----------
+    round : int
+        The round (0 based) that failed; the rounds before it are complete and
+        their outputs are kept.
+    stage : str
+        One of ``solve``, ``error``, ``estimate``, ``mark``, ``refine``,
+        ``validate``, ``transfer``, ``write``, ``resume``.
+    """
+
+    def __init__(self, message: str, *, round: int, stage: str):
+        self.round = int(round)
+        self.stage = stage
+        super().__init__(f"round {self.round}, stage {stage}: {message}")
+
+
+# ---------------------------------------------------------------------------
+# Data
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AdaptOptions:
+    """Everything besides the problem and the stopping rules that fixes the results.
+
+    A resumed run must use the same options; they are stored with the state.
+    """
+
+    estimator: str = "residual"
+    marking: str = "doerfler"
+    theta: float = 0.5
+    anisotropic: bool = True
+    ratio: float = 2.0
+    uniform: bool = False
+    c: float = 1.0
+    y_faces: str = "square"
+    refine: str = "simple"
+    validate: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class Case:
+    """A runnable study: a problem, its initial mesh and what is known about it.
+
+    Attributes
+    ----------
+    name : str
+    problem : FEProblem
+    mesh : skfem.MeshQuad1
+        The initial mesh.
+    exact_norm : float, optional
+        Energy norm of the exact solution (for relative errors).
+    description : str
+    """
+
+    name: str
+    problem: Any
+    mesh: MeshQuad1
+    exact_norm: float | None = None
+    description: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class AdaptResult:
+    """The outcome of :func:`adapt`.
+
+    Attributes
+    ----------
+    rows : tuple of dict
+        One row per round, keys :data:`COLUMNS` + :data:`EXTRA_COLUMNS`.
+    solution : FESolution
+        The last solution (on the last solved mesh).
+    indicators : Indicators
+        Its error indicators.
+    history : MeshHistory or None
+        Where the last solved mesh's cells lie in the initial mesh.
+    stop : str
+        ``tolerance``, ``rounds``, ``max_elements`` or ``max_dofs``.
+    out : pathlib.Path or None
+    """
+
+    rows: tuple[dict, ...]
+    solution: Any
+    indicators: Indicators
+    history: MeshHistory | None
+    stop: str
+    out: Path | None = None
+
+    @property
+    def mesh(self) -> MeshQuad1:
+        return self.solution.basis.mesh
+
+    def column(self, name: str) -> np.ndarray:
+        """One column as a float array (NaN where empty)."""
+        return np.array(
+            [np.nan if r.get(name) is None else float(r[name]) for r in self.rows], dtype=float
+        )
+
+
+Refiner = Callable[..., Any]
+"""``refine(mesh, split, history, round[, previous=...]) -> RefinedMesh``.
+
+``split`` is the (E,) bool mask of S, ``history`` the :class:`MeshHistory` of
+``mesh`` (None in round 0), ``previous`` what the step returned in the round
+before (None in round 0; after a resume a RefinedMesh whose ``solution`` is
+None). The result is a :class:`RefinedMesh` (``parent`` and ``local`` feed the
+transfer) or an object holding one as ``.refined``, such as
+:class:`fem_adapt.stable.StableRefinedMesh`; its ``regions`` (y-regions) are
+then kept for the next round, saved with the state, and used by the transfer.
+"""
+
+
+def square_faces(history: MeshHistory | None, n_faces: int) -> np.ndarray:
+    """Faces that are axis-parallel squares of their original cell's parametric square.
+
+    Every face of an original mesh (``history`` None) is one; so are the
+    children of 1-to-4 refinements of squares. Children of y-configurations and
+    of 1-to-2 splits are not.
+
+    Returns
+    -------
+    (M,) bool array
+    """
+    if history is None:
+        return np.ones(n_faces, dtype=bool)
+    u, v = history.param  # (4, M) each
+    # Corners 0-1 and 2-3 on constant v, 1-2 and 3-0 on constant u, or turned by one.
+    tol = 1e-12
+    upright = (
+        (np.abs(v[0] - v[1]) < tol)
+        & (np.abs(v[2] - v[3]) < tol)
+        & (np.abs(u[1] - u[2]) < tol)
+        & (np.abs(u[3] - u[0]) < tol)
+    )
+    turned = (
+        (np.abs(u[0] - u[1]) < tol)
+        & (np.abs(u[2] - u[3]) < tol)
+        & (np.abs(v[1] - v[2]) < tol)
+        & (np.abs(v[3] - v[0]) < tol)
+    )
+    width, height = np.ptp(u, axis=0), np.ptp(v, axis=0)
+    return (upright | turned) & (np.abs(width - height) <= tol * np.maximum(width, height))
+
+
+def simple_refiner(
+    c: float = 1.0, *, method: str = "auto", scheme: str = "simple", y_faces: str = "square"
+) -> Refiner:
+    """The default refinement step: optimal refinement with y-penalty ``c``.
+
+    ``formulate(mesh, split, c=c, scheme=scheme, no_y=...)``, ``solve(problem,
+    method)`` and ``apply_refinement(mesh, solution, history=history)``.
+
+    Parameters
+    ----------
+    c : float
+        Penalty of one y-configuration relative to one split.
+    method : str
+        Refinement solver (:func:`fem_adapt.solve.solve`).
+    scheme : {"simple", "three"}
+    y_faces : {"square", "all"}
+        Where y-configurations may go. ``"square"`` (default) allows them only in
+        faces that are squares of their original cell's parametrisation
+        (:func:`square_faces`): a y-configuration there has 45 degree corners in
+        parameter space, and no face ever gets a y-configuration inside an
+        earlier one or in a flat rectangle. ``"all"`` is the plain formulation;
+        repeated over rounds it nests y-configurations and the minimum angle
+        decays towards zero (on the L-shape: below 1 degree after 15 rounds,
+        with the estimator's efficiency degrading from 3 to 12 and the Q1 rate
+        falling to 0.4). The stable formulation is meant to replace this rule.
+    """
+    if y_faces not in ("square", "all"):
+        raise InvalidProblemError(f"y_faces must be 'square' or 'all', got {y_faces!r}")
+
+    def refine(mesh, split, history, round, previous=None):  # noqa: A002 (the protocol's name)
+        no_y = None if y_faces == "all" else ~square_faces(history, mesh.t.shape[1])
+        problem = formulate(mesh, split, c=c, scheme=scheme, no_y=no_y)
+        return apply_refinement(mesh, solve_refinement(problem, method), history=history)
+
+    refine.__name__ = f"simple_refiner(c={c:g}, y_faces={y_faces})"
+    return refine
+
+
+def stable_refiner(c: float = 1.0, *, method: str = "auto", time_limit: float = 60.0) -> Refiner:
+    """The stable refinement step (paper Problem 13, :func:`fem_adapt.stable.refine_stable`).
+
+    Earlier y-regions are either kept frozen or opened into their parent's
+    2 x 2 grid; y-configurations go only into parametric squares. The y-regions
+    travel from round to round in the returned
+    :class:`~fem_adapt.stable.StableRefinedMesh` (the loop's ``previous``).
+    """
+    from .stable import refine_stable
+
+    def refine(mesh, split, history, round, previous=None):  # noqa: A002 (the protocol's name)
+        regions = getattr(previous, "regions", None)
+        return refine_stable(
+            mesh,
+            split,
+            c=c,
+            history=history,
+            regions=regions,
+            method=method,
+            time_limit=time_limit,
+        )
+
+    refine.__name__ = f"stable_refiner(c={c:g})"
+    return refine
+
+
+def _core(step):
+    """The RefinedMesh of what a refinement step returned."""
+    inner = getattr(step, "refined", None)
+    return inner if inner is not None else step
+
+
+def _region_candidates(previous, n_faces: int) -> np.ndarray | None:
+    """For each face of a y-region, the other two faces of its region (else -1), ``(M, 2)``."""
+    regions = getattr(previous, "regions", None)
+    if regions is None or regions.n_regions == 0:
+        return None
+    faces = np.asarray(regions.faces, dtype=np.int64)  # (R, 3)
+    out = np.full((n_faces, 2), -1, dtype=np.int64)
+    for j in range(3):
+        out[faces[:, j]] = faces[:, [(j + 1) % 3, (j + 2) % 3]]
+    return out
+
+
+# ---------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------
+
+
+def adapt(
+    problem,
+    mesh: MeshQuad1,
+    *,
+    estimator: str | Callable = "residual",
+    marking: str = "doerfler",
+    theta: float = 0.5,
+    anisotropic: bool = True,
+    ratio: float = 2.0,
+    uniform: bool = False,
+    c: float = 1.0,
+    y_faces: str = "square",
+    refine: Refiner | str | None = None,
+    mark_edges: Callable | None = None,
+    tol: float | None = None,
+    rounds: int = 20,
+    max_elements: int | None = None,
+    max_dofs: int | None = None,
+    exact_norm: float | None = None,
+    out: str | os.PathLike | None = None,
+    resume: bool = False,
+    write_meshes: bool = True,
+    validate: bool = True,
+    progress: bool | None = None,
+) -> AdaptResult:
+    """Run the adaptive loop (module docstring) and return its history.
+
+    Parameters
+    ----------
+    problem : FEProblem
+        ``problem.solve(mesh)`` returns a solution with ``basis`` and ``u``;
+        ``problem.error(solution)`` (optional) the exact energy error or None.
+    mesh : skfem.MeshQuad1
+        Initial mesh (ignored when resuming from a saved round).
+    estimator : {"residual", "kelly", "zz"} or callable
+        ``estimator(solution) -> Indicators``.
+    marking : {"doerfler", "maximum"}
+    theta : float
+        Doerfler fraction or fraction of the maximum.
+    anisotropic : bool
+        Split only the edges across the direction that needs resolution.
+    ratio : float
+        Directional indicators within this factor refine both directions.
+    uniform : bool
+        Split every edge every round (1-to-4 everywhere), for comparison.
+    c : float
+        y-configuration penalty of the default refinement step.
+    y_faces : {"square", "all"}
+        Where the default refinement step may put y-configurations
+        (see :func:`simple_refiner`).
+    refine : {"simple", "stable"} or callable, optional
+        The refinement step: ``"simple"`` (default, :func:`simple_refiner`),
+        ``"stable"`` (:func:`stable_refiner`), or any :data:`Refiner`.
+    mark_edges : callable, optional
+        ``mark_edges(solution, indicators) -> (E,) bool`` replaces marking (for
+        edge thresholds such as :func:`fem_adapt.mark.edges_above`).
+    tol : float, optional
+        Stop when the estimate is at most ``tol``.
+    rounds : int
+        Maximum number of rounds (solves).
+    max_elements, max_dofs : int, optional
+        Never solve a mesh with more elements / DOFs: the round whose refinement
+        exceeds them is the last.
+    exact_norm : float, optional
+        Energy norm of the exact solution, for the ``relative_error`` column.
+    out : path, optional
+        Output directory (created): ``history.csv``, ``history.json``,
+        ``round_XXX.vtu``, ``state/round_XXX.npz``.
+    resume : bool
+        Continue from the last complete round saved in ``out`` (same problem and
+        options; stopping rules may change). Without it, old outputs are replaced.
+    write_meshes : bool
+        Write ``round_XXX.vtu`` files.
+    validate : bool
+        Validate every refined mesh (:func:`fem_adapt.validate.validate_refinement`).
+    progress : bool, optional
+        tqdm progress bar; default: when stderr is a terminal.
+
+    Returns
+    -------
+    AdaptResult
+
+    Raises
+    ------
+    AdaptError
+        Naming the round and stage that failed; completed rounds stay on disk.
+    """
+    if rounds < 1:
+        raise InvalidProblemError(f"rounds must be >= 1, got {rounds}")
+    options = AdaptOptions(
+        estimator=estimator if isinstance(estimator, str) else _name(estimator),
+        marking="all" if uniform else marking,
+        theta=float(theta),
+        anisotropic=bool(anisotropic) and not uniform,
+        ratio=float(ratio),
+        uniform=bool(uniform),
+        c=float(c),
+        y_faces=y_faces,
+        refine=refine
+        if isinstance(refine, str)
+        else ("simple" if refine is None else _name(refine)),
+        validate=bool(validate),
+    )
+    estimate_fn = _estimator(estimator)
+    refine_fn = _refiner(refine, c, y_faces)
+    outdir = _prepare_out(out, resume)
+    state = _initial_state(mesh, outdir, resume, options, problem)
+    rows: list[dict] = list(state.rows)
+    if state.round >= rounds:
+        raise AdaptError(
+            f"the saved run in {outdir} already completed {state.round} rounds; ask for more "
+            f"than {rounds}",
+            round=state.round,
+            stage="resume",
+        )
+    bar = _progress(progress, rounds, state.round)
+
+    solution = indicators = None
+    stop = "rounds"
+    try:
+        for k in range(state.round, rounds):
+            row: dict[str, Any] = {"round": k}
+            solution = _solve(problem, state.mesh, k, row)
+            _exact_error(problem, solution, exact_norm, k, row)
+            indicators = _estimate(estimate_fn, solution, k, row)
+            stop = _stop_before_refinement(indicators.estimate, k, tol, rounds)
+            refined = transferred = marked = None
+            if stop is None:
+                marked = _mark(solution, indicators, options, mark_edges, k, row)
+                refined = _refine(refine_fn, state, marked.edges, k, options, row)
+                transferred = _transfer(_core(refined), solution, state.previous, k, row)
+                stop = _stop_after_refinement(solution, _core(refined), max_elements, max_dofs)
+            row["stop"] = stop
+            rows.append(_complete(row))
+            _record(
+                outdir,
+                k,
+                state,
+                solution,
+                indicators,
+                marked,
+                refined,
+                transferred,
+                rows,
+                options,
+                stop,
+                write_meshes,
+                exact=getattr(problem, "exact", None),
+            )
+            _report(bar, row)
+            if stop is not None:
+                break
+            state = _State(
+                round=k + 1,
+                mesh=_core(refined).mesh,
+                history=_core(refined).history,
+                previous=refined,
+                transferred=transferred,
+                rows=tuple(rows),
+            )
+        else:
+            stop = "rounds"
+    finally:
+        if bar is not None:
+            bar.close()
+    return AdaptResult(
+        rows=tuple(rows),
+        solution=solution,
+        indicators=indicators,
+        history=state.history,
+        stop=stop or "rounds",
+        out=outdir,
+    )
+
+
+# ---------------------------------------------------------------------------
+# Stages
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class _State:
+    """What a round starts from: the mesh, how it was made, and the rows so far."""
+
+    round: int
+    mesh: MeshQuad1
+    history: MeshHistory | None = None
+    previous: Any = None  # what the refinement step returned (RefinedMesh or a wrapper)
+    transferred: np.ndarray | None = None
+    rows: tuple[dict, ...] = ()
+
+
+def _timed(row: dict, column: str, k: int, stage: str, fn, *args, **kwargs):
+    """Run a stage, store its wall time in ``row[column]``, wrap its failures."""
+    start = time.perf_counter()
+    try:
+        result = fn(*args, **kwargs)
+    except AdaptError:
+        raise
+    except FemAdaptError as e:
+        raise AdaptError(str(e), round=k, stage=stage) from e
+    except (KeyboardInterrupt, SystemExit, MemoryError):
+        raise
+    except Exception as e:
+        raise AdaptError(f"{type(e).__name__}: {e}", round=k, stage=stage) from e
+    row[column] = row.get(column, 0.0) + time.perf_counter() - start
+    return result
+
+
+def _solve(problem, mesh: MeshQuad1, k: int, row: dict):
+    solution = _timed(row, "t_solve", k, "solve", problem.solve, mesh)
+    u = np.asarray(getattr(solution, "u", None))
+    basis = getattr(solution, "basis", None)
+    if basis is None or u.ndim != 1 or u.shape[0] != basis.N:
+        raise AdaptError(
+            f"the solver returned no (basis, u) pair of matching size "
+            f"(u {u.shape}, basis {getattr(basis, 'N', None)} DOFs)",
+            round=k,
+            stage="solve",
+        )
+    bad = ~np.isfinite(u)
+    if bad.any():
+        raise AdaptError(
+            f"the solver returned {int(bad.sum())} non-finite values out of {u.shape[0]} "
+            "(diverged or singular system)",
+            round=k,
+            stage="solve",
+        )
+    row.update(
+        dofs=int(basis.N),
+        elements=int(mesh.t.shape[1]),
+        vertices=int(mesh.p.shape[1]),
+        min_angle_deg=_min_angle_deg(mesh),
+    )
+    return solution
+
+
+def _exact_error(problem, solution, exact_norm, k: int, row: dict) -> None:
+    error_fn = getattr(problem, "error", None)
+    error = None if error_fn is None else _timed(row, "t_error", k, "error", error_fn, solution)
+    if error is not None and not math.isfinite(error):
+        raise AdaptError(f"the exact error is {error}", round=k, stage="error")
+    row["error"] = None if error is None else float(error)
+    row["relative_error"] = (
+        None if error is None or not exact_norm else float(error) / float(exact_norm)
+    )
+
+
+def _estimate(estimate_fn, solution, k: int, row: dict) -> Indicators:
+    indicators = _timed(row, "t_estimate", k, "estimate", estimate_fn, solution)
+    m = solution.basis.mesh.t.shape[1]
+    eta = np.asarray(getattr(indicators, "eta", None))
+    directional = np.asarray(getattr(indicators, "directional", None))
+    if eta.shape != (m,):
+        raise AdaptError(
+            f"the estimator returned {eta.shape} indicators for {m} elements, expected ({m},)",
+            round=k,
+            stage="estimate",
+        )
+    if directional.shape != (2, m):
+        raise AdaptError(
+            f"the estimator returned directional indicators of shape {directional.shape}, "
+            f"expected (2, {m})",
+            round=k,
+            stage="estimate",
+        )
+    if not (np.all(np.isfinite(eta)) and np.all(eta >= 0)):
+        raise AdaptError(
+            f"the estimator returned {int((~(np.isfinite(eta) & (eta >= 0))).sum())} "
+            "negative or non-finite indicators",
+            round=k,
+            stage="estimate",
+        )
+    row["estimate"] = float(np.sqrt(np.sum(eta**2)))
+    error = row.get("error")
+    row["efficiency"] = row["estimate"] / error if error else None
+    return indicators
+
+
+def _stop_before_refinement(estimate: float, k: int, tol, rounds: int) -> str | None:
+    if tol is not None and estimate <= tol:
+        return "tolerance"
+    if k + 1 >= rounds:
+        return "rounds"
+    return None
+
+
+def _mark(solution, indicators, options: AdaptOptions, mark_edges, k: int, row: dict) -> Marking:
+    mesh = solution.basis.mesh
+
+    def run() -> Marking:
+        if mark_edges is None:
+            return mark(
+                mesh,
+                indicators,
+                strategy=options.marking,
+                theta=options.theta,
+                anisotropic=options.anisotropic,
+                ratio=options.ratio,
+            )
+        edges = np.asarray(mark_edges(solution, indicators))
+        if edges.dtype != bool or edges.shape != (mesh.facets.shape[1],):
+            raise AdaptError(
+                f"mark_edges must return an ({mesh.facets.shape[1]},) bool mask, got "
+                f"{edges.dtype} {edges.shape}",
+                round=k,
+                stage="mark",
+            )
+        elements = np.zeros(mesh.t.shape[1], dtype=bool)
+        elements[mesh.f2t[0, edges]] = True
+        return Marking(elements=elements, edges=edges, direction=np.where(elements, 2, -1))
+
+    marked = _timed(row, "t_mark", k, "mark", run)
+    if marked.n_edges == 0:
+        raise AdaptError(
+            "the marking selected no edge (all indicators zero, or a threshold above every "
+            "edge value): nothing to refine; use tol= to stop on a small estimate",
+            round=k,
+            stage="mark",
+        )
+    row.update(marked_edges=marked.n_edges, marked_elements=marked.n_elements)
+    return marked
+
+
+def _accepts_previous(fn) -> bool:
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == "previous" or p.kind is p.VAR_KEYWORD for p in params)
+
+
+def _refine(refine_fn, state: _State, split, k: int, options: AdaptOptions, row: dict):
+    mesh = state.mesh
+    extra = {"previous": state.previous} if _accepts_previous(refine_fn) else {}
+    step = _timed(row, "t_refine", k, "refine", refine_fn, mesh, split, state.history, k, **extra)
+    refined = _core(step)
+    if not hasattr(refined, "mesh") or not hasattr(refined, "parent"):
+        raise AdaptError(
+            f"the refinement step returned {type(step).__name__}, expected a RefinedMesh",
+            round=k,
+            stage="refine",
+        )
+    if options.validate:
+        _timed(
+            row,
+            "t_validate",
+            k,
+            "validate",
+            validate_refinement,
+            refined,
+            reference=mesh,
+            mandatory_pairs=mesh.facets[:, split].T,
+        )
+    sol = getattr(refined, "solution", None)
+    row["splits"] = int(sol.n_splits) if sol is not None else None
+    row["y"] = int(sol.n_y) if sol is not None else int(getattr(refined, "n_y_regions", 0))
+    return step
+
+
+def _transfer(refined: RefinedMesh, solution, previous, k: int, row: dict) -> np.ndarray:
+    def run():
+        # Children of opened y-regions may lie in any face of their region.
+        candidates = _region_candidates(previous, solution.basis.mesh.t.shape[1])
+        plan = transfer_plan(refined, solution.basis, candidates=candidates)
+        return plan.apply(solution.u)
+
+    return _timed(row, "t_transfer", k, "transfer", run)
+
+
+def _stop_after_refinement(solution, refined, max_elements, max_dofs) -> str | None:
+    new = refined.mesh
+    if max_elements is not None and new.t.shape[1] > max_elements:
+        return "max_elements"
+    if max_dofs is not None and _n_dofs(solution.basis.elem, new) > max_dofs:
+        return "max_dofs"
+    return None
+
+
+def _n_dofs(element, mesh: MeshQuad1) -> int:
+    """DOFs of ``element`` on ``mesh`` without building a basis."""
+    scalar = getattr(element, "elem", element)
+    dim = 2 if scalar is not element else 1
+    n = (
+        scalar.nodal_dofs * mesh.p.shape[1]
+        + scalar.facet_dofs * mesh.facets.shape[1]
+        + scalar.interior_dofs * mesh.t.shape[1]
+    )
+    return int(dim * n)
+
+
+def _complete(row: dict) -> dict:
+    """Row with every column present (None where not applicable), timings rounded."""
+    out = {c: row.get(c) for c in COLUMNS + EXTRA_COLUMNS}
+    for c in TIMING_COLUMNS:
+        if out[c] is None and c in ("t_solve", "t_estimate"):
+            out[c] = 0.0
+    return out
+
+
+def _report(bar, row: dict) -> None:
+    err = row.get("error")
+    log.info(
+        "round %d: %d dofs, %d elements, estimate %.4g, error %s, |S| %s, splits %s, y %s, "
+        "min angle %.3g deg, solve %.3g s, estimate %.3g s, refine %s s",
+        row["round"],
+        row["dofs"],
+        row["elements"],
+        row["estimate"],
+        "-" if err is None else f"{err:.4g}",
+        row.get("marked_edges"),
+        row.get("splits"),
+        row.get("y"),
+        row["min_angle_deg"],
+        row["t_solve"],
+        row["t_estimate"],
+        "-" if row.get("t_refine") is None else f"{row['t_refine']:.3g}",
+    )
+    if bar is not None:
+        post = {"dofs": row["dofs"], "est": f"{row['estimate']:.3g}"}
+        if err is not None:
+            post["err"] = f"{err:.3g}"
+        bar.set_postfix(post, refresh=False)
+        bar.update(1)
+
+
+def _progress(progress: bool | None, rounds: int, start: int):
+    if progress is None:
+        progress = sys.stderr.isatty()
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=rounds, initial=start, desc="adapt", unit="round", file=sys.stderr)
+
+
+def _refiner(refine, c: float, y_faces: str) -> Refiner:
+    if refine is None or refine == "simple":
+        return simple_refiner(c, y_faces=y_faces)
+    if refine == "stable":
+        return stable_refiner(c)
+    if callable(refine):
+        return refine
+    raise InvalidProblemError(f"refine must be 'simple', 'stable' or a callable, got {refine!r}")
+
+
+def _estimator(estimator) -> Callable:
+    if callable(estimator):
+        return estimator
+    if estimator not in ESTIMATORS:
+        raise AdaptError(
+            f"estimator must be one of {sorted(ESTIMATORS)} or a callable, got {estimator!r}",
+            round=0,
+            stage="estimate",
+        )
+    return ESTIMATORS[estimator]
+
+
+def _name(fn) -> str:
+    return getattr(fn, "__qualname__", None) or getattr(fn, "__name__", type(fn).__name__)
+
+
+def _min_angle_deg(mesh: MeshQuad1) -> float:
+    x = mesh.p[:, mesh.t]
+    nxt = np.roll(x, -1, axis=1) - x
+    prv = np.roll(x, 1, axis=1) - x
+    cross = nxt[0] * prv[1] - nxt[1] * prv[0]
+    dot = np.einsum("ikm,ikm->km", nxt, prv)
+    return float(np.degrees(np.arctan2(np.abs(cross), dot).min()))
+
+
+# ---------------------------------------------------------------------------
+# Output and state
+# ---------------------------------------------------------------------------
+
+
+def _prepare_out(out, resume: bool) -> Path | None:
+    if out is None:
+        if resume:
+            raise AdaptError("resume=True needs out=", round=0, stage="resume")
+        return None
+    outdir = Path(out)
+    try:
+        (outdir / "state").mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise AdaptError(f"cannot create {outdir}: {e}", round=0, stage="write") from e
+    if not resume:
+        # A fresh run must not leave rounds of an older, longer run behind.
+        for old in [
+            *outdir.glob("round_[0-9][0-9][0-9]*.vtu"),
+            *(outdir / "state").glob("round_*.npz"),
+        ]:
+            old.unlink(missing_ok=True)
+    return outdir
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None], mode: str = "wb") -> None:
+    """Write through ``write(file)`` into a temporary file, then rename it over ``path``."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _atomic_write_path(path: Path, write: Callable[[str], None]) -> None:
+    """Like :func:`_atomic_write` for writers that want a file name (meshio)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _json_value(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _options_json(options: AdaptOptions, problem) -> str:
+    return json.dumps(
+        {"options": asdict(options), "problem": type(problem).__name__}, sort_keys=True
+    )
+
+
+def _record(
+    outdir: Path | None,
+    k: int,
+    state: _State,
+    solution,
+    indicators: Indicators,
+    marked: Marking | None,
+    refined: RefinedMesh | None,
+    transferred: np.ndarray | None,
+    rows: list[dict],
+    options: AdaptOptions,
+    stop: str | None,
+    write_meshes: bool,
+    exact=None,
+) -> None:
+    """Write the round's mesh, state and history; the state file marks the round complete."""
+    if outdir is None:
+        return
+    row = rows[-1]
+    start = time.perf_counter()
+    try:
+        if write_meshes:
+            _write_round_mesh(
+                outdir / f"round_{k:03d}.vtu", state, solution, indicators, marked, exact
+            )
+        row["t_write"] = time.perf_counter() - start
+        _write_state(
+            outdir / "state" / f"round_{k:03d}.npz",
+            k,
+            refined,
+            transferred,
+            rows,
+            options,
+            stop,
+            solution.problem,
+        )
+        _write_history(outdir, rows, options, stop)
+    except OSError as e:
+        raise AdaptError(f"cannot write outputs to {outdir}: {e}", round=k, stage="write") from e
+
+
+def _vertex_values(basis, u: np.ndarray) -> np.ndarray:
+    """Values at mesh vertices, ``(N,)`` or ``(N, 3)`` (vectors padded for VTU)."""
+    nodal = np.asarray(basis.nodal_dofs)  # (dim, N)
+    if nodal.shape[0] == 1:
+        return np.asarray(u)[nodal[0]]
+    vals = np.asarray(u)[nodal].T
+    return np.column_stack([vals, np.zeros(vals.shape[0])])
+
+
+def _write_round_mesh(path: Path, state: _State, solution, indicators, marked, exact) -> None:
+    import meshio
+
+    mesh = solution.basis.mesh
+    basis = solution.basis
+    point_data = {"u": _vertex_values(basis, solution.u)}
+    if state.transferred is not None:
+        point_data["u_transferred"] = _vertex_values(basis, state.transferred)
+    if exact is not None:
+        try:
+            value = np.asarray(exact(mesh.p[0], mesh.p[1]), dtype=float)
+            point_data["u_exact"] = (
+                value if value.ndim == 1 else np.column_stack([value.T, np.zeros(value.shape[1])])
+            )
+        except Exception:  # a display aid only: never fail a round on it
+            log.debug("exact solution not written", exc_info=True)
+    cell_data = {
+        "eta": indicators.eta,
+        "eta_dir0": indicators.directional[0],
+        "eta_dir1": indicators.directional[1],
+    }
+    if marked is not None:
+        cell_data["marked"] = marked.elements.astype(np.int8)
+        cell_data["direction"] = np.asarray(marked.direction, dtype=np.int8)
+    prev = _core(state.previous) if state.previous is not None else None
+    if prev is not None:
+        for name in ("parent", "template", "y_region"):
+            cell_data[name] = np.asarray(getattr(prev, name))
+    points = np.column_stack([mesh.p.T, np.zeros(mesh.p.shape[1])])
+    mio = meshio.Mesh(
+        points,
+        [("quad", mesh.t.T.astype(np.int64))],
+        point_data=point_data,
+        cell_data={k: [np.asarray(v)] for k, v in cell_data.items()},
+    )
+    # meshio picks the format from the file name; the temporary name hides it.
+    _atomic_write_path(path, lambda name: meshio.write(name, mio, file_format="vtu"))
+
+
+def _named_sets(prefix: str, named: Mapping | None) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    names = list((named or {}).keys())
+    out[f"{prefix}_names"] = np.array(json.dumps([str(n) for n in names]))
+    for i, name in enumerate(names):
+        out[f"{prefix}_{i}"] = np.asarray(named[name], dtype=np.int64)
+    return out
+
+
+def _read_sets(data, prefix: str) -> dict[str, np.ndarray] | None:
+    names = json.loads(str(data[f"{prefix}_names"]))
+    if not names:
+        return None
+    return {name: data[f"{prefix}_{i}"] for i, name in enumerate(names)}
+
+
+def _write_state(path, k, refined, transferred, rows, options, stop, problem) -> None:
+    arrays: dict[str, np.ndarray] = {
+        "round": np.array(k),
+        "final": np.array(stop is not None),
+        "rows": np.array(json.dumps([{c: _json_value(v) for c, v in r.items()} for r in rows])),
+        "options": np.array(_options_json(options, problem)),
+    }
+    if stop is None:
+        regions = getattr(refined, "regions", None)
+        refined = _core(refined)
+        new = refined.mesh
+        arrays.update(p=new.p, t=new.t)
+        arrays.update(_named_sets("boundary", new.boundaries))
+        arrays.update(_named_sets("subdomain", new.subdomains))
+        h = refined.history
+        arrays.update(origin=h.origin, param=h.param, origin_corners=h.origin_corners)
+        for name in ("parent", "template", "y_region", "local"):
+            arrays[f"refined_{name}"] = np.asarray(getattr(refined, name))
+        arrays["transferred"] = np.asarray(transferred)
+        if regions is not None:
+            arrays["regions_faces"] = np.asarray(regions.faces)
+            arrays["regions_vertices"] = np.asarray(regions.vertices)
+    _atomic_write(path, lambda f: np.savez(f, **arrays))
+
+
+def _write_history(outdir: Path, rows: list[dict], options: AdaptOptions, stop) -> None:
+    columns = COLUMNS + EXTRA_COLUMNS
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(columns)
+    for r in rows:
+        writer.writerow(["" if r.get(c) is None else _csv_value(r[c]) for c in columns])
+    text = buf.getvalue()
+    _atomic_write(outdir / "history.csv", lambda f: f.write(text), mode="w")
+    doc = {
+        "columns": list(columns),
+        "rows": [{c: _json_value(r.get(c)) for c in columns} for r in rows],
+        "options": asdict(options),
+        "stop": stop,
+    }
+    text_json = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+    _atomic_write(outdir / "history.json", lambda f: f.write(text_json), mode="w")
+
+
+def _csv_value(v) -> str:
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def _initial_state(mesh, outdir, resume: bool, options: AdaptOptions, problem) -> _State:
+    if not resume:
+        return _State(round=0, mesh=mesh)
+    files = sorted((outdir / "state").glob("round_[0-9][0-9][0-9].npz"))
+    wanted = _options_json(options, problem)
+    # The last round that refined: a round that stopped is recomputed, since the
+    # new stopping rules may let it continue.
+    for path in reversed(files):
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                if bool(data["final"]):
+                    continue
+                if str(data["options"]) != wanted:
+                    raise AdaptError(
+                        f"{path} was written with other options ({data['options']}); "
+                        f"this run has {wanted}",
+                        round=int(data["round"]),
+                        stage="resume",
+                    )
+                return _load_state(data)
+        except AdaptError:
+            raise
+        except Exception as e:
+            raise AdaptError(f"cannot read {path}: {e}", round=0, stage="resume") from e
+    log.info("resume: no complete refined round in %s, starting from round 0", outdir)
+    return _State(round=0, mesh=mesh)
+
+
+def _load_state(data) -> _State:
+    k = int(data["round"])
+    mesh = MeshQuad1(
+        np.array(data["p"]),
+        np.array(data["t"]),
+        _boundaries=_read_sets(data, "boundary"),
+        _subdomains=_read_sets(data, "subdomain"),
+    )
+    history = MeshHistory(
+        origin=np.array(data["origin"]),
+        param=np.array(data["param"]),
+        origin_corners=np.array(data["origin_corners"]),
+    )
+    previous = RefinedMesh(
+        mesh=mesh,
+        parent=np.array(data["refined_parent"]),
+        history=history,
+        template=np.array(data["refined_template"]),
+        y_region=np.array(data["refined_y_region"]),
+        solution=None,  # not stored: the refinement problem is not needed to go on
+        local=np.array(data["refined_local"]),
+    )
+    if "regions_faces" in data:
+        from .stable import StableRefinedMesh, YRegions
+
+        regions = YRegions(
+            faces=np.array(data["regions_faces"]), vertices=np.array(data["regions_vertices"])
+        )
+        previous = StableRefinedMesh(refined=previous, regions=regions)
+    rows = tuple(json.loads(str(data["rows"])))
+    log.info("resume: continuing after round %d", k)
+    return _State(
+        round=k + 1,
+        mesh=mesh,
+        history=history,
+        previous=previous,
+        transferred=np.array(data["transferred"]),
+        rows=rows,
+    )
+
+
+# ---------------------------------------------------------------------------
+# Convergence
+# ---------------------------------------------------------------------------
+
+
+def convergence_rate(dofs, values, *, skip: int = 1) -> float:
+    """Fitted rate ``r`` of ``values ~ C dofs^(-r)`` (least squares in log-log).
+
+    The first ``skip`` rounds (pre-asymptotic on a coarse initial mesh) and empty
+    values are left out.
+    """
+    d = np.asarray(dofs, dtype=float)[skip:]
+    v = np.asarray([np.nan if x is None else x for x in values], dtype=float)[skip:]
+    ok = np.isfinite(v) & (v > 0) & np.isfinite(d) & (d > 0)
+    if ok.sum() < 2:
+        return float("nan")
+    slope = np.polyfit(np.log(d[ok]), np.log(v[ok]), 1)[0]
+    return float(-slope)
+
+
+def plot_convergence(rows, path, *, title: str = "", skip: int = 1, extra=None) -> Path:
+    """Energy error (and estimate) against DOFs, log-log, with fitted rates, as PNG.
+
+    ``extra`` is an optional list of ``(label, rows)`` runs drawn in the same axes.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for label, runs in [("", rows), *(extra or [])]:
+        dofs = [r["dofs"] for r in runs]
+        for column, style in (("error", "o-"), ("estimate", "s--")):
+            values = [r.get(column) for r in runs]
+            if all(v is None for v in values):
+                continue
+            rate = convergence_rate(dofs, values, skip=skip)
+            name = f"{label} {column}".strip()
+            ax.loglog(
+                dofs,
+                [np.nan if v is None else v for v in values],
+                style,
+                label=f"{name} (rate {rate:.3f})",
+                markersize=4,
+            )
+    ax.set_xlabel("DOFs")
+    ax.set_ylabel("energy error / estimate")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    _atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
+    plt.close(fig)
+    return path

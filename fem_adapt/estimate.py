@@ -1,0 +1,593 @@
+"""A posteriori error estimators on quad meshes, isotropic and directional.
+
+Every estimator maps a discrete solution (anything with ``problem``, ``basis``
+and ``u``, e.g. :class:`solvers.base.FESolution`) to :class:`Indicators`: one
+indicator per element plus its split over the element's two reference
+directions, so that marking can refine only across the direction where the
+error lives.
+
+Estimators
+----------
+``residual``
+    ``eta_K^2 = h_min^2 / p^2 ||f + div flux(u_h)||_K^2
+    + sum_E c_E |K| / |E| / p ||[flux(u_h) . n]||_E^2``: element residuals plus
+    flux jumps (``c_E = 1/2`` on interior edges, each shared by two elements,
+    ``1`` on Neumann edges where the jump is ``g - flux . n``), as scikit-fem's
+    example 22 does for triangles, with the anisotropic length scales of
+    Kunert: ``h_min`` the cell's smaller width and ``|K| / |E|`` its thickness
+    across ``E`` (both ``h`` on a square cell, as in the isotropic estimator).
+    Element residuals need second derivatives of ``u_h``: :func:`hessian`
+    computes them exactly for bilinear (non-affine) cells.
+``kelly``
+    The jump terms only.
+``zz``
+    Zienkiewicz-Zhu: ``eta_K = ||G - flux(u_h)||_K`` with ``G`` the flux recovered
+    by area weighted nodal averaging in the solution's own Lagrange space.
+
+Directions
+----------
+Reference direction 0 runs from a cell's ``t[0]`` to ``t[1]`` (local edges 0
+and 2 run along it), direction 1 from ``t[1]`` to ``t[2]`` (local edges 1 and 3).
+``directional[d]`` measures error that varies along direction ``d``: for the
+jump based estimators, the jumps across the two edges transversal to ``d``
+(local edges ``d + 1`` and ``d + 3``) plus the element residual shared in the
+same proportion; for ``zz``, the error of the recovered flux projected on ``d``. Resolving
+direction ``d`` means halving the cell along it: split local edges ``d`` and
+``d + 2`` (see :mod:`fem_adapt.mark`). In every estimator
+``directional[0]**2 + directional[1]**2 == eta**2``.
+
+The estimators read the PDE from ``solution.problem`` through the methods
+``flux(mesh, tind, grad)``, ``residual(mesh, tind, x, grad, hess)`` and
+``neumann(mesh)`` (see :class:`solvers.base.FEProblem`); all loops run over
+local DOFs or quadrature points, never over elements or edges.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from skfem import CellBasis, ElementQuad1, ElementQuad2, ElementVector
+
+from .errors import InvalidProblemError
+
+__all__ = [
+    "ESTIMATORS",
+    "Indicators",
+    "edge_flux",
+    "estimate",
+    "hessian",
+    "kelly_estimator",
+    "reference_basis",
+    "residual_estimator",
+    "zz_estimator",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class Indicators:
+    """Per-element error indicators.
+
+    Attributes
+    ----------
+    eta : (M,) float array
+        ``eta_K >= 0``; the global estimate is ``sqrt(sum eta_K^2)``.
+    directional : (2, M) float array
+        ``eta_K`` split over the reference directions (module docstring):
+        ``directional[0]**2 + directional[1]**2 == eta**2``.
+    method : str
+        ``"residual"``, ``"kelly"``, ``"zz"`` or a user name.
+    """
+
+    eta: np.ndarray
+    directional: np.ndarray
+    method: str = ""
+
+    @property
+    def estimate(self) -> float:
+        """The global estimate ``sqrt(sum eta_K^2)``."""
+        return float(np.sqrt(np.sum(self.eta**2)))
+
+    @property
+    def n_elements(self) -> int:
+        return int(self.eta.shape[0])
+
+
+def _indicators(d2: np.ndarray, method: str) -> Indicators:
+    """Build :class:`Indicators` from squared directional contributions ``(2, M)``."""
+    d2 = np.maximum(d2, 0.0)
+    eta = np.sqrt(d2.sum(axis=0))
+    directional = np.sqrt(d2)
+    for a in (eta, directional):
+        a.setflags(write=False)
+    return Indicators(eta=eta, directional=directional, method=method)
+
+
+# ---------------------------------------------------------------------------
+# Reference Lagrange bases with second derivatives
+# ---------------------------------------------------------------------------
+
+# 1D Lagrange polynomials on [0, 1] as (value, first, second derivative) callables.
+_Q1_1D = (
+    (lambda s: 1 - s, lambda s: -np.ones_like(s), lambda s: np.zeros_like(s)),
+    (lambda s: s, lambda s: np.ones_like(s), lambda s: np.zeros_like(s)),
+)
+_Q2_1D = (
+    (lambda s: (1 - s) * (1 - 2 * s), lambda s: 4 * s - 3, lambda s: np.full_like(s, 4.0)),
+    (lambda s: s * (2 * s - 1), lambda s: 4 * s - 1, lambda s: np.full_like(s, 4.0)),
+    (lambda s: 4 * s * (1 - s), lambda s: 4 - 8 * s, lambda s: np.full_like(s, -8.0)),
+)
+# Local DOF -> (index along direction 0, index along direction 1) into the 1D
+# polynomials, in scikit-fem's local order (corners, edge midpoints, centre).
+_TENSOR = {
+    "Q1": (_Q1_1D, ((0, 0), (1, 0), (1, 1), (0, 1))),
+    "Q2": (
+        _Q2_1D,
+        ((0, 0), (1, 0), (1, 1), (0, 1), (2, 0), (1, 2), (2, 1), (0, 2), (2, 2)),
+    ),
+}
+
+
+def _scalar_name(elem) -> str:
+    inner = elem.elem if isinstance(elem, ElementVector) else elem
+    if type(inner) is ElementQuad1:
+        return "Q1"
+    if type(inner) is ElementQuad2:
+        return "Q2"
+    raise InvalidProblemError(
+        f"estimators support ElementQuad1 and ElementQuad2 (or ElementVector of them), "
+        f"got {type(inner).__name__}"
+    )
+
+
+def reference_basis(name: str, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Q1 or Q2 reference basis on ``[0, 1]^2`` with derivatives up to order two.
+
+    Parameters
+    ----------
+    name : {"Q1", "Q2"}
+    x : (2, q) float array
+        Reference points.
+
+    Returns
+    -------
+    phi : (n, q)
+    dphi : (2, n, q)
+    ddphi : (2, 2, n, q)
+        For the ``n`` local DOFs in scikit-fem's order.
+    """
+    polys, table = _TENSOR[name]
+    a, b = np.asarray(x[0], dtype=np.float64), np.asarray(x[1], dtype=np.float64)
+    pa = [[f(a) for f in p] for p in polys]  # [poly][derivative] -> (q,)
+    pb = [[f(b) for f in p] for p in polys]
+    n, q = len(table), a.shape[0]
+    phi = np.empty((n, q))
+    dphi = np.empty((2, n, q))
+    ddphi = np.empty((2, 2, n, q))
+    for k, (i, j) in enumerate(table):
+        phi[k] = pa[i][0] * pb[j][0]
+        dphi[0, k] = pa[i][1] * pb[j][0]
+        dphi[1, k] = pa[i][0] * pb[j][1]
+        ddphi[0, 0, k] = pa[i][2] * pb[j][0]
+        ddphi[1, 1, k] = pa[i][0] * pb[j][2]
+        ddphi[0, 1, k] = ddphi[1, 0, k] = pa[i][1] * pb[j][1]
+    return phi, dphi, ddphi
+
+
+def _bilinear_geometry(p: np.ndarray, t: np.ndarray, x: np.ndarray):
+    """Jacobian ``(2, 2, M, q)`` (``J[i, a] = dx_i / dxi_a``), its inverse, and the
+    mixed second derivative ``d^2 x / dxi_0 dxi_1`` ``(2, M)`` of the bilinear maps."""
+    corners = p[:, t]  # (2, 4, M)
+    _, dpsi, _ = reference_basis("Q1", x)  # (2, 4, q)
+    jac = np.einsum("ijm,ajq->iamq", corners, dpsi)
+    det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
+    inv = np.empty_like(jac)
+    inv[0, 0] = jac[1, 1] / det
+    inv[1, 1] = jac[0, 0] / det
+    inv[0, 1] = -jac[0, 1] / det
+    inv[1, 0] = -jac[1, 0] / det
+    mixed = corners[:, 0] - corners[:, 1] + corners[:, 2] - corners[:, 3]
+    return jac, inv, mixed
+
+
+def hessian(basis: CellBasis, u: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
+    """Exact physical Hessian of a Q1/Q2 field on bilinear cells.
+
+    With ``J`` the Jacobian of the cell map ``F`` and ``g`` the physical gradient,
+    ``D^2_xi u = J^T H J + sum_i g_i D^2_xi F_i``; for a bilinear map only the
+    mixed derivative of ``F`` is non-zero, so ``H`` follows in closed form. The
+    Q1 Hessian is therefore not zero on non-parallelogram cells.
+
+    Parameters
+    ----------
+    basis : skfem.CellBasis
+        Scalar or ``ElementVector`` Q1/Q2 basis.
+    u : (N,) float array
+    x : (2, q) float array, optional
+        Reference points; default ``basis.X`` (the quadrature points).
+
+    Returns
+    -------
+    (2, 2, M, q) float array, or (2, 2, 2, M, q) for a vector field
+        ``[..., i, j, m, k]``: ``d^2 u / dx_i dx_j`` on element ``m`` at point ``k``
+        (the leading axis of a vector field is the component).
+    """
+    x = basis.X if x is None else x
+    name = _scalar_name(basis.elem)
+    _, dphi, ddphi = reference_basis(name, x)
+    jac, inv, mixed = _bilinear_geometry(basis.mesh.p, basis.mesh.t, x)
+    dofs = basis.element_dofs  # (n_local, M)
+    vector = isinstance(basis.elem, ElementVector)
+    comps = [u[dofs[c::2]] for c in range(2)] if vector else [u[dofs]]
+    out = []
+    for uc in comps:  # (n, M)
+        d1 = np.einsum("km,akq->amq", uc, dphi)
+        d2 = np.einsum("km,abkq->abmq", uc, ddphi)
+        g = np.einsum("aimq,amq->imq", inv, d1)
+        corr = np.einsum("imq,im->mq", g, mixed)
+        d2[0, 1] -= corr
+        d2[1, 0] -= corr
+        out.append(np.einsum("aimq,abmq,bjmq->ijmq", inv, d2, inv))
+    return np.stack(out) if vector else out[0]
+
+
+# ---------------------------------------------------------------------------
+# Building blocks
+# ---------------------------------------------------------------------------
+
+
+def _problem(solution):
+    problem = getattr(solution, "problem", None)
+    for name in ("flux", "residual", "neumann"):
+        if not callable(getattr(problem, name, None)):
+            raise InvalidProblemError(
+                f"the solution's problem ({type(problem).__name__}) has no {name}() method; "
+                "see solvers.base.FEProblem"
+            )
+    return problem
+
+
+def _normal_component(flux: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """``flux . n``: ``(n, q)`` for a vector flux, ``(2, n, q)`` for a tensor (stress)."""
+    if flux.ndim == normal.ndim:
+        return np.einsum("inq,inq->nq", flux, normal)
+    return np.einsum("ijnq,jnq->inq", flux, normal)
+
+
+def _sq(a: np.ndarray) -> np.ndarray:
+    """Pointwise squared norm over leading component axes, ``(n, q)``."""
+    return a**2 if a.ndim == 2 else np.sum(a**2, axis=tuple(range(a.ndim - 2)))
+
+
+def _edge_lengths(mesh) -> np.ndarray:
+    """Lengths of the four local edges of every cell, ``(4, M)``."""
+    x = mesh.p[:, mesh.t]
+    return np.linalg.norm(np.roll(x, -1, axis=1) - x, axis=0)
+
+
+_REF_CORNERS = np.array([[0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
+
+
+@dataclass(frozen=True, eq=False)
+class _EdgeTrace:
+    """A field's gradient on edges, seen from one side, at Gauss points.
+
+    Points are placed along each edge from the side-0 cell's first vertex, so both
+    sides of an interior edge see the same physical points in the same order.
+    """
+
+    grad: np.ndarray  # (2, n, q) or (2, 2, n, q)
+    tind: np.ndarray  # (n,) cells
+    x: np.ndarray  # (2, n, q) physical points
+    normal: np.ndarray  # (2, n) unit normal, outward of the side-0 cell
+    dx: np.ndarray  # (n, q) length weights
+
+
+def _gauss(order: int) -> tuple[np.ndarray, np.ndarray]:
+    s, w = np.polynomial.legendre.leggauss(order)
+    return 0.5 * (s + 1.0), 0.5 * w
+
+
+def _local_edge(mesh, cells: np.ndarray, facets: np.ndarray) -> np.ndarray:
+    """Local index ``k`` with ``t2f[k, cell] == facet``."""
+    return np.argmax(mesh.t2f[:, cells] == facets, axis=0)
+
+
+def _edge_tables(name: str, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reference gradients on the local edges: ``[2 k + reversed]`` -> (2, n, q).
+
+    Returns the element's and the bilinear map's tables, ``(8, 2, n_local, q)``
+    and ``(8, 2, 4, q)``.
+    """
+    phis, psis = [], []
+    for k in range(4):
+        a, b = _REF_CORNERS[:, k], _REF_CORNERS[:, (k + 1) % 4]
+        for sigma in (s, 1.0 - s):
+            ref = a[:, None] + sigma[None, :] * (b - a)[:, None]
+            phis.append(reference_basis(name, ref)[1])
+            psis.append(reference_basis("Q1", ref)[1])
+    return np.stack(phis), np.stack(psis)
+
+
+def _edge_trace(basis, u: np.ndarray, facets: np.ndarray, side: int, order: int) -> _EdgeTrace:
+    """Gradient of ``u`` on ``facets`` from cell ``f2t[side]`` (no inverse-map Newton).
+
+    The bilinear map restricted to a cell side is linear, so the reference point
+    of a physical edge point is known in closed form: the trace is exact however
+    distorted the cells are (scikit-fem's facet bases invert the map by Newton,
+    which fails on very flat cells).
+    """
+    mesh = basis.mesh
+    p, t = mesh.p, mesh.t
+    f0 = mesh.f2t[0, facets]
+    k0 = _local_edge(mesh, f0, facets)
+    start = t[k0, f0]  # orientation of every edge: from the side-0 cell's vertex k0
+    end = t[(k0 + 1) % 4, f0]
+    cells = f0 if side == 0 else mesh.f2t[1, facets]
+    k = k0 if side == 0 else _local_edge(mesh, cells, facets)
+    s, w = _gauss(order)
+    forward = t[k, cells] == start
+    name = _scalar_name(basis.elem)
+    # A trace point sits at fraction s (or 1 - s, when the cell runs the edge the
+    # other way) along one of four local edges: eight point sets in all, so the
+    # reference derivatives are tabulated once and gathered per edge.
+    dphi_tab, dpsi_tab = _edge_tables(name, s)
+    which = 2 * k + (~forward).astype(np.intp)
+    n, q = cells.shape[0], s.shape[0]
+    corners = p[:, t[:, cells]]  # (2, 4, n)
+    dofs = basis.element_dofs[:, cells]
+    vector = isinstance(basis.elem, ElementVector)
+    comps = [u[dofs[c::2]] for c in range(2)] if vector else [u[dofs]]
+    jac = np.empty((2, 2, n, q))
+    g_ref = np.empty((len(comps), 2, n, q))
+    for g in range(8):
+        idx = np.flatnonzero(which == g)
+        if idx.size == 0:
+            continue
+        jac[:, :, idx] = np.einsum("ijn,ajq->ianq", corners[:, :, idx], dpsi_tab[g])
+        for c, uc in enumerate(comps):
+            g_ref[c][:, idx] = np.einsum("akq,kn->anq", dphi_tab[g], uc[:, idx])
+    det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
+    inv = (
+        np.stack([np.stack([jac[1, 1], -jac[0, 1]]), np.stack([-jac[1, 0], jac[0, 0]])]) / det
+    )  # inv[a, i] = d xi_a / d x_i
+    # Physical gradient: J^-T grad_ref.
+    grads = [inv[0] * g_ref[c][0] + inv[1] * g_ref[c][1] for c in range(len(comps))]
+    grad = np.stack(grads) if vector else grads[0]
+    d = p[:, end] - p[:, start]
+    length = np.linalg.norm(d, axis=0)
+    # Outward normal of the side-0 cell: (dy, -dx) for counter-clockwise cells. The
+    # mesh is consistently oriented, so either side's Jacobian sign tells which.
+    orient = np.sign(det[:, 0])
+    normal = np.stack([d[1], -d[0]]) / length * orient
+    x = p[:, start][:, :, None] + d[:, :, None] * s[None, None, :]
+    return _EdgeTrace(grad=grad, tind=cells, x=x, normal=normal, dx=length[:, None] * w[None, :])
+
+
+def _edge_order(basis) -> int:
+    # Enough for the squared jump of a polynomial trace; distorted cells add a
+    # little rational variation that one extra point keeps negligible.
+    return 3 if _scalar_name(basis.elem) == "Q1" else 4
+
+
+def _facet_integrals(solution) -> tuple[np.ndarray, np.ndarray]:
+    """Per facet ``(E,)``: ``||[flux . n]||_E^2`` on interior edges, ``||g - flux . n||_E^2``
+    on Neumann edges (zero elsewhere), and whether the facet is a Neumann edge."""
+    problem = _problem(solution)
+    basis, u = solution.basis, solution.u
+    mesh = basis.mesh
+    order = _edge_order(basis)
+    values = np.zeros(mesh.facets.shape[1])
+    neumann = np.zeros(mesh.facets.shape[1], dtype=bool)
+    interior = np.flatnonzero(mesh.f2t[1] >= 0)
+    if len(interior):
+        sides = [_edge_trace(basis, u, interior, s, order) for s in (0, 1)]
+        fluxes = [problem.flux(mesh, tr.tind, tr.grad) for tr in sides]
+        normal = np.broadcast_to(sides[0].normal[:, :, None], sides[0].x.shape)
+        jump = _normal_component(fluxes[0] - fluxes[1], normal)
+        values[interior] = np.sum(_sq(jump) * sides[0].dx, axis=1)
+    for facets, g in problem.neumann(mesh):
+        facets = np.asarray(facets, dtype=np.int64)
+        if len(facets) == 0:
+            continue
+        tr = _edge_trace(basis, u, facets, 0, order)
+        flux = problem.flux(mesh, tr.tind, tr.grad)
+        normal = np.broadcast_to(tr.normal[:, :, None], tr.x.shape)
+        r = g(tr.x) - _normal_component(flux, normal)
+        values[facets] += np.sum(_sq(r) * tr.dx, axis=1)
+        neumann[facets] = True
+    return values, neumann
+
+
+def _cell_sizes(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Edge lengths ``(4, M)``, areas ``(M,)`` and mean widths along both directions ``(2, M)``."""
+    lengths = _edge_lengths(mesh)
+    x = mesh.p[:, mesh.t]
+    d1, d2 = x[:, 2] - x[:, 0], x[:, 3] - x[:, 1]
+    area = 0.5 * np.abs(d1[0] * d2[1] - d1[1] * d2[0])
+    widths = np.stack([0.5 * (lengths[0] + lengths[2]), 0.5 * (lengths[1] + lengths[3])])
+    return lengths, area, widths
+
+
+def _jump_terms(solution, degree: int) -> np.ndarray:
+    """``c_E |K| / |E| / p ||jump||_E^2`` gathered per cell and direction, ``(2, M)``.
+
+    ``|K| / |E|`` is the cell's thickness across edge ``E`` (``h`` on a square):
+    the anisotropic scaling of Kunert's estimator, which keeps the long sides of
+    flat cells from being overweighted the way ``h_E`` would.
+    """
+    mesh = solution.basis.mesh
+    values, neumann = _facet_integrals(solution)
+    lengths, area, _ = _cell_sizes(mesh)
+    factor = np.where(neumann, 1.0, 0.5)[mesh.t2f]  # interior edges are shared by two
+    w = factor * values[mesh.t2f] * area / lengths / degree  # (4, M)
+    # Jumps across local edges 1 and 3 measure variation along direction 0.
+    return np.stack([w[1] + w[3], w[0] + w[2]])
+
+
+def _residual_terms(solution, degree: int) -> np.ndarray:
+    """``h_min^2 / p^2 ||f + div flux||_K^2`` per cell, ``(M,)``.
+
+    ``h_min`` (the smaller mean width) is again the anisotropic scaling: the
+    residual of a flat cell is bounded by its thickness, not its length.
+    """
+    problem = _problem(solution)
+    basis, u = solution.basis, solution.u
+    mesh = basis.mesh
+    tind = np.arange(mesh.t.shape[1])
+    field = basis.interpolate(u)
+    x = np.asarray(basis.global_coordinates())
+    r = problem.residual(mesh, tind, x, field.grad, hessian(basis, u))
+    r2 = np.sum(_sq(np.asarray(r)) * basis.dx, axis=1)
+    _, _, widths = _cell_sizes(mesh)
+    return widths.min(axis=0) ** 2 / degree**2 * r2
+
+
+def _split_like(term: np.ndarray, parts: np.ndarray) -> np.ndarray:
+    """Share a per-cell term ``(M,)`` over the directions like ``parts`` ``(2, M)`` (half
+    and half where both vanish).
+
+    The element residual has no direction of its own; the jumps of the same cell
+    tell where the unresolved variation is (for ``u = u(x)`` both the residual
+    ``f = -u''`` and the jumps live along x).
+    """
+    total = parts.sum(axis=0)
+    share = np.divide(parts, total, out=np.full_like(parts, 0.5), where=total > 0)
+    return share * term
+
+
+def _degree(basis) -> int:
+    return 1 if _scalar_name(basis.elem) == "Q1" else 2
+
+
+# ---------------------------------------------------------------------------
+# Estimators
+# ---------------------------------------------------------------------------
+
+
+def residual_estimator(solution) -> Indicators:
+    """Residual estimator: element residuals plus flux jumps (module docstring).
+
+    Parameters
+    ----------
+    solution : FESolution
+        ``solution.problem`` provides ``flux``, ``residual`` and ``neumann``.
+
+    Returns
+    -------
+    Indicators
+    """
+    p = _degree(solution.basis)
+    jumps = _jump_terms(solution, p)
+    return _indicators(jumps + _split_like(_residual_terms(solution, p), jumps), "residual")
+
+
+def kelly_estimator(solution) -> Indicators:
+    """Kelly estimator: the flux jump (and Neumann residual) terms only."""
+    return _indicators(_jump_terms(solution, _degree(solution.basis)), "kelly")
+
+
+def _recovered_flux(solution) -> tuple[list[np.ndarray], CellBasis]:
+    """Area weighted nodal average of the flux, one scalar Lagrange field per entry.
+
+    Returns the DOF vectors of the recovered flux entries and the scalar basis.
+    """
+    problem = _problem(solution)
+    basis, u = solution.basis, solution.u
+    mesh = basis.mesh
+    scalar_elem = basis.elem.elem if isinstance(basis.elem, ElementVector) else basis.elem
+    scalar = basis.split_bases()[0] if isinstance(basis.elem, ElementVector) else basis
+    # The flux at each cell's own DOF locations: a basis whose "quadrature" points
+    # are the reference DOF locations.
+    locs = scalar_elem.doflocs.T
+    at_dofs = CellBasis(mesh, basis.elem, quadrature=(locs, np.ones(locs.shape[1])))
+    tind = np.arange(mesh.t.shape[1])
+    flux = problem.flux(mesh, tind, at_dofs.interpolate(u).grad)  # (..., M, n_local)
+    area = basis.dx.sum(axis=1)  # (M,)
+    dofs = scalar.element_dofs  # (n_local, M)
+    weight = np.bincount(
+        dofs.ravel(), weights=np.broadcast_to(area, dofs.shape).ravel(), minlength=scalar.N
+    )
+    entries = flux.reshape(-1, *flux.shape[-2:])  # (k, M, n_local)
+    recovered = []
+    for f in entries:
+        s = np.bincount(dofs.ravel(), weights=(f.T * area).ravel(), minlength=scalar.N)
+        recovered.append(s / weight)
+    return recovered, scalar
+
+
+def zz_estimator(solution) -> Indicators:
+    """Zienkiewicz-Zhu recovery estimator ``||G - flux(u_h)||_K``.
+
+    The directional split projects the pointwise error ``e = G - flux`` on the
+    unit tangents ``a_d`` of the reference directions, ``|e a_d|^2``, and
+    rescales both parts so that they sum to ``eta_K^2`` (on skewed cells the
+    projections are not orthogonal).
+    """
+    problem = _problem(solution)
+    basis, u = solution.basis, solution.u
+    mesh = basis.mesh
+    recovered, scalar = _recovered_flux(solution)
+    tind = np.arange(mesh.t.shape[1])
+    flux = problem.flux(mesh, tind, basis.interpolate(u).grad)
+    g = np.stack([np.asarray(scalar.interpolate(r)) for r in recovered]).reshape(flux.shape)
+    e = g - flux
+    dx = basis.dx
+    eta2 = np.sum(_sq(e) * dx, axis=1)
+    jac, _, _ = _bilinear_geometry(mesh.p, mesh.t, basis.X)
+    parts = []
+    for d in range(2):
+        a = jac[:, d] / np.linalg.norm(jac[:, d], axis=0)  # (2, M, q)
+        proj = np.einsum("...inq,inq->...nq", e, a)
+        parts.append(np.sum(_sq(proj) * dx, axis=1))
+    return _indicators(_split_like(eta2, np.stack(parts)), "zz")
+
+
+ESTIMATORS: dict[str, Callable] = {
+    "residual": residual_estimator,
+    "kelly": kelly_estimator,
+    "zz": zz_estimator,
+}
+"""Estimators by name."""
+
+
+def estimate(solution, method: str = "residual") -> Indicators:
+    """Run the estimator called ``method`` (a key of :data:`ESTIMATORS`)."""
+    if method not in ESTIMATORS:
+        raise InvalidProblemError(f"estimator must be one of {sorted(ESTIMATORS)}, got {method!r}")
+    return ESTIMATORS[method](solution)
+
+
+# ---------------------------------------------------------------------------
+# Edge quantities
+# ---------------------------------------------------------------------------
+
+
+def edge_flux(solution) -> np.ndarray:
+    """Integrated normal flux magnitude across every edge, ``int_E |flux . n| ds``, ``(E,)``.
+
+    For elasticity that is the integrated traction ``int_E |sigma n| ds``, the
+    quantity the paper thresholds in its roof example (Figure 12). Interior
+    edges average the two sides. Indexed like ``mesh.facets``.
+    """
+    problem = _problem(solution)
+    basis, u = solution.basis, solution.u
+    mesh = basis.mesh
+    order = _edge_order(basis)
+    out = np.zeros(mesh.facets.shape[1])
+    interior = mesh.f2t[1] >= 0
+    everything = np.arange(mesh.facets.shape[1])
+    parts = [(everything, 0, np.where(interior, 0.5, 1.0))]
+    if interior.any():
+        parts.append((np.flatnonzero(interior), 1, 0.5))
+    for facets, side, factor in parts:
+        tr = _edge_trace(basis, u, facets, side, order)
+        flux = problem.flux(mesh, tr.tind, tr.grad)
+        normal = np.broadcast_to(tr.normal[:, :, None], tr.x.shape)
+        magnitude = np.sqrt(_sq(_normal_component(flux, normal)))
+        out[facets] += factor * np.sum(magnitude * tr.dx, axis=1)
+    return out

@@ -1,0 +1,276 @@
+"""Transfer of finite element fields from a mesh to its refinement.
+
+A plan, then an apply (as in DOLFINx)::
+
+    plan = transfer_plan(refined, basis_old, basis_new)
+    u_new = plan.apply(u_old)
+
+Every DOF of the refined mesh is a nodal (Lagrange) value at a point of one
+child cell; the child's corners in its PARENT's reference square
+(:attr:`fem_adapt.templates.RefinedMesh.local`) locate that point in the parent
+without any point search, and the parent's basis functions evaluated there give
+one sparse row. The plan is that sparse matrix. Cost: linear in the number of
+new DOFs, no search structure.
+
+Exactness
+---------
+1-to-2 and 1-to-4 children (and copies, and the 3-refinement strips and grid)
+are axis-parallel rectangles of the parent's reference square: the child map is
+the parent map composed with an axis-parallel affine map, which maps Q1 into Q1
+and Q2 into Q2. The spaces are nested and nodal interpolation reproduces the old
+field exactly. The children of a y-configuration (1-to-3) are general quads of
+the reference square, the spaces are not nested, and the transfer is nodal
+interpolation: exact at the new DOF locations only.
+
+The template location is exact when the parent map is affine or the child
+nested. Otherwise (a y-child of a bilinear cell, or vertices placed through a
+non-affine ORIGINAL cell in later rounds) the new DOF's actual position differs
+from its template image by a little; a few Newton steps on the parent's
+bilinear map, started at the template location, find the exact reference point,
+so the transfer is true nodal interpolation at the new DOF locations. A point
+a hair outside its parent (the original map bows a straight parent edge) is
+evaluated by the parent's polynomial, slightly extrapolated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from skfem import ElementVector
+from skfem.assembly import Dofs
+
+from .errors import InvalidProblemError
+from .estimate import reference_basis
+from .templates import Y_TEMPLATES
+
+__all__ = ["TransferPlan", "transfer_plan", "NESTED_TEMPLATES"]
+
+NESTED_TEMPLATES: frozenset[int] = frozenset({0, 1, 3, 10, 11, 13})
+"""Template codes whose children are nested (the transfer is exact on them)."""
+
+# The rest (y-configurations and the one- and three-sided 3-refinements) hold
+# children that are not axis-parallel rectangles of the parent.
+assert not NESTED_TEMPLATES & Y_TEMPLATES
+
+
+@dataclass(frozen=True, eq=False)
+class TransferPlan:
+    """A linear map from old to new DOF vectors.
+
+    Attributes
+    ----------
+    matrix : scipy.sparse.csr_matrix, shape (N_new, N_old)
+        Per scalar component: row ``j`` holds the old scalar basis functions at
+        new DOF ``j``'s location.
+    n_components : int
+        1 for scalar fields, 2 for ``ElementVector`` fields (DOFs interleaved as
+        scikit-fem numbers them: ``dim * scalar_dof + component``).
+    nested : (M',) bool array
+        Children on which the transfer is exact.
+    """
+
+    matrix: csr_matrix
+    n_components: int
+    nested: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(N_new, N_old)`` counted in DOFs of the (possibly vector) field."""
+        n, m = self.matrix.shape
+        return (n * self.n_components, m * self.n_components)
+
+    def apply(self, u_old: np.ndarray) -> np.ndarray:
+        """Transfer ``u_old`` ``(N_old,)`` or ``(N_old, k)`` to the refined mesh."""
+        u_old = np.asarray(u_old)
+        if u_old.shape[0] != self.shape[1]:
+            raise InvalidProblemError(
+                f"field has {u_old.shape[0]} DOFs, the plan expects {self.shape[1]}"
+            )
+        c = self.n_components
+        if c == 1:
+            return self.matrix @ u_old
+        out = np.empty((self.shape[0],) + u_old.shape[1:], dtype=np.result_type(u_old, float))
+        for i in range(c):
+            out[i::c] = self.matrix @ u_old[i::c]
+        return out
+
+
+def _scalar(elem):
+    if isinstance(elem, ElementVector):
+        return elem.elem, 2
+    return elem, 1
+
+
+def _element_name(elem) -> str:
+    from .estimate import _scalar_name
+
+    return _scalar_name(elem)
+
+
+def _scalar_dofs(basis_or_none, mesh, elem) -> np.ndarray:
+    """Scalar element DOFs ``(n_local, M)`` of ``elem`` on ``mesh``."""
+    scalar, dim = _scalar(elem)
+    if basis_or_none is not None and dim == 1:
+        return np.asarray(basis_or_none.element_dofs)
+    dofs = np.asarray(Dofs(mesh, scalar).element_dofs)
+    if basis_or_none is not None:
+        # The interleaving transfer relies on scikit-fem numbering vector DOFs
+        # as dim * scalar + component; check it rather than assume it.
+        vec = np.asarray(basis_or_none.element_dofs)
+        if not all(np.array_equal(vec[c::dim], dim * dofs + c) for c in range(dim)):
+            raise InvalidProblemError("unexpected DOF numbering of the vector basis")
+    return dofs
+
+
+def _bilinear_map(corners: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear map of quads ``corners`` (2, 4, N) at ``xi`` (2, N): point and Jacobian."""
+    a, b = xi
+    w = ((1 - a) * (1 - b), a * (1 - b), a * b, (1 - a) * b)
+    da = (-(1 - b), 1 - b, b, -b)
+    db = (-(1 - a), -a, a, 1 - a)
+    x = sum(corners[:, j] * w[j] for j in range(4))
+    jac = np.stack(
+        [
+            sum(corners[:, j] * da[j] for j in range(4)),
+            sum(corners[:, j] * db[j] for j in range(4)),
+        ],
+        axis=1,
+    )  # (2, 2, N): jac[i, k] = d x_i / d xi_k
+    return x, jac
+
+
+def _pull_back(corners: np.ndarray, target: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """Solve ``F(xi) = target`` for the bilinear maps ``F`` of ``corners`` by Newton from ``xi``.
+
+    The start is the template location, exact for affine cells and within
+    round-off of the answer otherwise, so a few steps converge quadratically.
+    """
+    scale = float(np.abs(corners).max(initial=1.0))
+    xi = xi.copy()
+    for _ in range(8):
+        x, jac = _bilinear_map(corners, xi)
+        r = target - x
+        if np.abs(r).max(initial=0.0) <= 1e-15 * scale:
+            break
+        det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
+        xi[0] += (jac[1, 1] * r[0] - jac[0, 1] * r[1]) / det
+        xi[1] += (jac[0, 0] * r[1] - jac[1, 0] * r[0]) / det
+    return xi
+
+
+def _outside(xi: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    return np.any((xi < -tol) | (xi > 1.0 + tol), axis=0)
+
+
+def _relocate(mesh_old, cell, xi, target, candidates) -> None:
+    """Move points outside their cell's reference square into a candidate cell, in place.
+
+    Only the (few) points outside are tried, candidate column by candidate
+    column; a point keeps its cell (and is extrapolated) when no candidate holds it.
+    """
+    out = np.flatnonzero(_outside(xi))
+    for j in range(candidates.shape[1]):
+        if out.size == 0:
+            return
+        alt = candidates[cell[out], j]
+        ok = alt >= 0
+        idx, alt = out[ok], alt[ok]
+        start = np.full((2, idx.size), 0.5)
+        trial = _pull_back(mesh_old.p[:, mesh_old.t[:, alt]], target[:, idx], start)
+        inside = ~_outside(trial)
+        cell[idx[inside]] = alt[inside]
+        xi[:, idx[inside]] = trial[:, inside]
+        out = np.flatnonzero(_outside(xi))
+
+
+def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> TransferPlan:
+    """Build the transfer from ``basis_old`` (on the input mesh) to the refined mesh.
+
+    Parameters
+    ----------
+    refined : RefinedMesh
+        Needs ``mesh``, ``parent`` and ``local``.
+    basis_old : skfem.CellBasis
+        Q1 or Q2 basis (scalar or ``ElementVector``) on the mesh that was refined.
+    basis_new : skfem.CellBasis, optional
+        The target basis on ``refined.mesh`` with the same element; by default the
+        DOF numbering a new basis of that element on ``refined.mesh`` would get
+        (so the loop need not build a basis twice).
+    candidates : (M, K) int array, optional
+        Other old cells that may hold a child's points, ``-1`` for none, for
+        refinements whose children are not inside their parent: the grid cells of
+        an opened y-region (stable refinement) cover parts of all three region
+        faces. A DOF whose point lies outside its parent is looked up in these.
+
+    Returns
+    -------
+    TransferPlan
+    """
+    local = getattr(refined, "local", None)
+    if local is None:
+        raise InvalidProblemError(
+            "the refined mesh has no 'local' coordinates (children in their parents' "
+            "reference squares); refine with fem_adapt.templates.apply_refinement"
+        )
+    mesh_new = refined.mesh
+    parent = np.asarray(refined.parent, dtype=np.int64)
+    m_new = mesh_new.t.shape[1]
+    if parent.shape != (m_new,) or local.shape != (2, 4, m_new):
+        raise InvalidProblemError(
+            f"refined.parent {parent.shape} and refined.local {local.shape} do not match "
+            f"the {m_new} cells of refined.mesh"
+        )
+    mesh_old = basis_old.mesh
+    if parent.size and parent.max() >= mesh_old.t.shape[1]:
+        raise InvalidProblemError(
+            f"refined.parent names cell {parent.max()}, the old basis's mesh has "
+            f"{mesh_old.t.shape[1]} cells"
+        )
+    elem = basis_old.elem
+    if basis_new is not None:
+        if type(basis_new.elem) is not type(elem) or _scalar(basis_new.elem)[0].__class__ is not (
+            _scalar(elem)[0].__class__
+        ):
+            raise InvalidProblemError("basis_old and basis_new must use the same element")
+        if basis_new.mesh.t.shape != mesh_new.t.shape:
+            raise InvalidProblemError("basis_new does not live on refined.mesh")
+    scalar, dim = _scalar(elem)
+    name = _element_name(elem)
+    old_dofs = _scalar_dofs(basis_old, mesh_old, elem)  # (n, M)
+    new_dofs = _scalar_dofs(basis_new, mesh_new, elem)  # (n, M')
+    n_old = int(old_dofs.max()) + 1
+    n_new = int(new_dofs.max()) + 1
+
+    # One owner cell per new DOF: any cell holding it gives the same value up to
+    # round-off (the old field is continuous), so keep the last writer.
+    owner = np.empty(n_new, dtype=np.int64)
+    owner[new_dofs.ravel()] = np.arange(new_dofs.size)
+    local_dof, child = np.divmod(owner, m_new)
+    # The DOF's reference location in its child, then in the parent.
+    a, b = scalar.doflocs[local_dof].T  # (2, N_new)
+    w = ((1 - a) * (1 - b), a * (1 - b), a * b, (1 - a) * b)
+    # Template coordinates give the parent reference point directly; Newton on the
+    # parent's bilinear map then moves it to the DOF's actual position, which
+    # differs when vertices were placed through a non-affine original cell.
+    xp = sum(local[:, j, child] * w[j] for j in range(4))  # (2, N_new)
+    target = sum(mesh_new.p[:, mesh_new.t[j, child]] * w[j] for j in range(4))
+    cell = parent[child]
+    xp = _pull_back(mesh_old.p[:, mesh_old.t[:, cell]], target, xp)
+    if candidates is not None:
+        candidates = np.asarray(candidates, dtype=np.int64)
+        if candidates.ndim != 2 or candidates.shape[0] != mesh_old.t.shape[1]:
+            raise InvalidProblemError(
+                f"candidates must have shape ({mesh_old.t.shape[1]}, K), got {candidates.shape}"
+            )
+        _relocate(mesh_old, cell, xp, target, candidates)
+    phi, _, _ = reference_basis(name, xp)  # (n_local_old, N_new)
+    cols = old_dofs[:, cell]  # (n_local_old, N_new)
+    rows = np.broadcast_to(np.arange(n_new), phi.shape)
+    # Lagrange functions vanish at most nested points; drop round-off zeros.
+    keep = np.abs(phi) > 1e-14
+    matrix = csr_matrix((phi[keep], (rows[keep], cols[keep])), shape=(n_new, n_old))
+    nested = np.isin(np.asarray(refined.template), list(NESTED_TEMPLATES))
+    nested.setflags(write=False)
+    return TransferPlan(matrix=matrix, n_components=dim, nested=nested)

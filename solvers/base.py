@@ -1,0 +1,294 @@
+"""The protocol of the adaptive loop's FE problems, and what they share.
+
+A problem is anything with ``solve(mesh) -> FESolution``; the estimators of
+:mod:`fem_adapt.estimate` additionally read the PDE through four methods
+(``flux``, ``residual``, ``neumann``, ``error``), so that one estimator serves
+every problem. Meshes are ``skfem.MeshQuad1``; elements are Lagrange Q1 or Q2
+(``ElementQuad1``, ``ElementQuad2``), vector valued through ``ElementVector``.
+
+Array layout (scikit-fem): points ``(2, N)``, cells ``(4, M)``; fields at
+quadrature points ``(..., n, q)`` for ``n`` elements or facets and ``q`` points;
+a scalar gradient is ``(2, n, q)``, a vector gradient ``(2, 2, n, q)`` with
+``grad[i, j] = d u_i / d x_j``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.linalg import splu
+from skfem import CellBasis, ElementQuad1, ElementQuad2, ElementVector, MeshQuad1
+from skfem.element import Element
+
+from fem_adapt.errors import FemAdaptError, InvalidProblemError
+
+__all__ = [
+    "ELEMENTS",
+    "Coefficient",
+    "FEProblem",
+    "FESolution",
+    "SolveError",
+    "boundary_facets",
+    "element_coefficient",
+    "element_degree",
+    "lagrange_element",
+    "linear_solve",
+    "n_dofs",
+]
+
+log = logging.getLogger(__name__)
+
+ELEMENTS = ("Q1", "Q2")
+"""Element names every problem accepts."""
+
+Coefficient = float | Callable[[np.ndarray, np.ndarray], np.ndarray] | Mapping[str, float]
+"""A piecewise constant coefficient: a number, ``f(x, y)`` evaluated at element
+centres, or ``{subdomain name: value}`` (elements in no named subdomain get the
+value of the key ``"default"``, else an error)."""
+
+
+class SolveError(FemAdaptError, RuntimeError):
+    """The linear solve failed or produced non-finite values."""
+
+
+@dataclass(frozen=True, eq=False)
+class FESolution:
+    """A discrete solution with the basis it lives in.
+
+    Attributes
+    ----------
+    problem : FEProblem
+        The problem that produced it (estimators read the PDE data from it).
+    basis : skfem.CellBasis
+        The basis of ``u``; ``basis.mesh`` is the mesh that was solved on.
+    u : (N,) float array
+        Degrees of freedom, ``N = basis.N``.
+    seconds : float
+        Wall time of assembly plus solve.
+    info : dict
+        Problem specific details (matrix size, solver name, ...).
+    """
+
+    problem: Any
+    basis: CellBasis
+    u: np.ndarray
+    seconds: float = 0.0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def mesh(self) -> MeshQuad1:
+        return self.basis.mesh
+
+    @property
+    def n_dofs(self) -> int:
+        return int(self.basis.N)
+
+    @property
+    def n_elements(self) -> int:
+        return int(self.basis.mesh.t.shape[1])
+
+
+@runtime_checkable
+class FEProblem(Protocol):
+    """What the adaptive loop and the estimators need from an FE problem."""
+
+    element: str
+
+    def solve(self, mesh: MeshQuad1) -> FESolution:
+        """Assemble and solve on ``mesh``."""
+
+    def skfem_element(self) -> Element:
+        """The scikit-fem element of the solution (scalar or ``ElementVector``)."""
+
+    def flux(self, mesh: MeshQuad1, tind: np.ndarray, grad: np.ndarray) -> np.ndarray:
+        """Flux (``kappa grad u``) or stress of a gradient ``grad`` on elements ``tind``.
+
+        ``tind`` has shape ``(n,)``; ``grad`` ``(2, n, q)`` or ``(2, 2, n, q)``;
+        the result has the shape of ``grad``.
+        """
+
+    def residual(
+        self, mesh: MeshQuad1, tind: np.ndarray, x: np.ndarray, grad: np.ndarray, hess: np.ndarray
+    ) -> np.ndarray:
+        """Strong residual ``f + div(flux)`` inside the elements, ``(n, q)`` or ``(2, n, q)``.
+
+        ``x`` is ``(2, n, q)``; ``hess`` ``(2, 2, n, q)`` (scalar) or ``(2, 2, 2, n, q)``
+        (``hess[c]`` the Hessian of component ``c``).
+        """
+
+    def neumann(self, mesh: MeshQuad1) -> list[tuple[np.ndarray, Callable]]:
+        """Neumann parts of the boundary as ``(facets, g)``, ``g(x) -> flux . n`` data."""
+
+    def error(self, solution: FESolution) -> float | None:
+        """Energy error against the exact solution, or None when it is unknown."""
+
+
+# ---------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------
+
+
+def lagrange_element(name: str, *, vector: bool = False) -> Element:
+    """The scikit-fem element called ``name`` ("Q1" or "Q2")."""
+    if name not in ELEMENTS:
+        raise InvalidProblemError(f"element must be one of {ELEMENTS}, got {name!r}")
+    elem = ElementQuad1() if name == "Q1" else ElementQuad2()
+    return ElementVector(elem) if vector else elem
+
+
+def element_degree(name: str) -> int:
+    """Polynomial degree of a named element."""
+    if name not in ELEMENTS:
+        raise InvalidProblemError(f"element must be one of {ELEMENTS}, got {name!r}")
+    return ELEMENTS.index(name) + 1
+
+
+def n_dofs(mesh: MeshQuad1, element: Element) -> int:
+    """Number of DOFs of ``element`` on ``mesh`` without building a basis."""
+    scalar = element.elem if isinstance(element, ElementVector) else element
+    dim = 2 if isinstance(element, ElementVector) else 1
+    n = (
+        scalar.nodal_dofs * mesh.p.shape[1]
+        + scalar.facet_dofs * mesh.facets.shape[1]
+        + scalar.interior_dofs * mesh.t.shape[1]
+    )
+    return int(dim * n)
+
+
+def element_coefficient(mesh: MeshQuad1, value: Coefficient, name: str) -> np.ndarray:
+    """Evaluate a piecewise constant coefficient, one value per element, shape ``(M,)``."""
+    m = mesh.t.shape[1]
+    if isinstance(value, Mapping):
+        out = np.full(m, np.nan)
+        subdomains = mesh.subdomains or {}
+        for key, v in value.items():
+            if key == "default":
+                continue
+            if key not in subdomains:
+                raise InvalidProblemError(
+                    f"{name}: unknown subdomain {key!r}; the mesh has {sorted(subdomains)}"
+                )
+            out[np.asarray(subdomains[key], dtype=np.int64)] = float(v)
+        missing = np.isnan(out)
+        if missing.any():
+            if "default" not in value:
+                raise InvalidProblemError(
+                    f"{name}: {int(missing.sum())} elements lie in no listed subdomain and "
+                    "no 'default' value is given"
+                )
+            out[missing] = float(value["default"])
+        return out
+    if callable(value):
+        centre = mesh.p[:, mesh.t].mean(axis=1)
+        out = np.asarray(value(centre[0], centre[1]), dtype=np.float64)
+        out = np.broadcast_to(out, (m,)).copy()
+    else:
+        out = np.full(m, float(value))
+    if not np.all(np.isfinite(out)):
+        raise InvalidProblemError(f"{name} is not finite on {int((~np.isfinite(out)).sum())} cells")
+    return out
+
+
+def boundary_facets(mesh: MeshQuad1, names, what: str) -> np.ndarray:
+    """Facet ids of the named boundaries (sorted, unique); ``None`` means all boundary facets."""
+    if names is None:
+        return np.asarray(mesh.boundary_facets(), dtype=np.int64)
+    named = mesh.boundaries or {}
+    parts = []
+    for name in names:
+        if name not in named:
+            raise InvalidProblemError(
+                f"{what}: unknown boundary {name!r}; the mesh has {sorted(named) or 'none'}"
+            )
+        parts.append(np.asarray(named[name], dtype=np.int64))
+    if not parts:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(np.concatenate(parts))
+
+
+def evaluate_data(g, x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Evaluate data ``g`` (a number, a tuple of numbers or ``g(x, y)``) on points ``x``."""
+    if callable(g):
+        value = np.asarray(g(x[0], x[1]), dtype=np.float64)
+    else:
+        value = np.asarray(g, dtype=np.float64)
+        if value.ndim == 1:  # a constant vector: one entry per component
+            value = value.reshape((-1,) + (1,) * (x.ndim - 1))
+    return np.broadcast_to(value, shape)
+
+
+def linear_solve(
+    a: csr_matrix, b: np.ndarray, method: str = "direct", *, points: np.ndarray | None = None
+) -> np.ndarray:
+    """Solve ``a x = b`` (symmetric positive definite after condensation).
+
+    ``direct`` is SuperLU in symmetric mode: minimum degree ordering of
+    ``A^T + A`` and diagonal pivots. Without symmetric mode SuperLU pivots off
+    the diagonal and destroys the ordering (30x slower on adapted meshes); the
+    default COLAMD ordering ignores the symmetry. ``cg`` is conjugate gradients
+    with a Jacobi preconditioner.
+
+    ``points`` (2, N), the DOF locations, renumber the unknowns lexicographically
+    before the factorization. Minimum degree breaks its many ties by index, and
+    refinement appends new vertices at the end: on adapted meshes that numbering
+    made the factorization 5x (at 1.7e5 DOFs) to 100x (at 5e5) slower and denser
+    than on the same mesh renumbered in space.
+    """
+    perm = None
+    if points is not None and method == "direct":
+        points = np.asarray(points)
+        perm = np.lexsort((points[1], points[0]))
+        a = a[perm][:, perm]
+        b = np.asarray(b)[perm]
+    if method == "direct":
+        try:
+            lu = splu(
+                a.tocsc(),
+                permc_spec="MMD_AT_PLUS_A",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+        except RuntimeError as e:  # SuperLU: "Factor is exactly singular"
+            raise SolveError(
+                f"the direct solver failed on a system of size {a.shape[0]}: {e}"
+            ) from e
+        x = lu.solve(np.asarray(b, dtype=np.float64))
+    elif method == "cg":
+        from scipy.sparse import diags
+        from scipy.sparse.linalg import cg
+
+        d = a.diagonal()
+        x, info = cg(a, b, rtol=1e-12, maxiter=20 * a.shape[0], M=diags(1.0 / d))
+        if info != 0:
+            raise SolveError(f"cg did not converge ({info} iterations)")
+    else:
+        raise InvalidProblemError(f"linear solver must be 'direct' or 'cg', got {method!r}")
+    x = np.asarray(x, dtype=np.float64)
+    if perm is not None:
+        out = np.empty_like(x)
+        out[perm] = x
+        x = out
+    if not np.all(np.isfinite(x)):
+        raise SolveError(
+            f"the linear solve returned {int((~np.isfinite(x)).sum())} non-finite values "
+            f"(singular or badly scaled system of size {a.shape[0]})"
+        )
+    return x
+
+
+class Timer:
+    """Wall time of a block: ``with Timer() as t: ...; t.seconds``."""
+
+    def __enter__(self) -> Timer:
+        self._start = time.perf_counter()
+        self.seconds = 0.0
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.seconds = time.perf_counter() - self._start

@@ -1,0 +1,423 @@
+"""The adaptive loop: history, outputs, stopping, resume after a kill, typed errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+import textwrap
+from dataclasses import dataclass
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+
+from cases.lshape import make_case
+from fem_adapt import apply_refinement, formulate, solve
+from fem_adapt.adapt import (
+    COLUMNS,
+    EXTRA_COLUMNS,
+    TIMING_COLUMNS,
+    AdaptError,
+    adapt,
+    simple_refiner,
+    square_faces,
+)
+from fem_adapt.cli import main
+from fem_adapt.estimate import Indicators, edge_flux
+from fem_adapt.mark import edges_above
+from fem_adapt.meshes import grid
+from fem_adapt.templates import MeshHistory
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def case():
+    return make_case("Q1")
+
+
+def strip(rows):
+    """Rows without timings (everything else must be reproducible)."""
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+# ---------------------------------------------------------------------------
+# History and outputs
+# ---------------------------------------------------------------------------
+
+
+def test_history_columns_and_files(case, tmp_path):
+    result = adapt(case.problem, case.mesh, rounds=4, out=tmp_path, exact_norm=case.exact_norm)
+    assert len(result.rows) == 4 and result.stop == "rounds"
+    header = (tmp_path / "history.csv").read_text().splitlines()[0].split(",")
+    assert tuple(header[: len(COLUMNS)]) == COLUMNS
+    assert tuple(header) == COLUMNS + EXTRA_COLUMNS
+    rows = read_csv(tmp_path / "history.csv")
+    assert [int(r["round"]) for r in rows] == [0, 1, 2, 3]
+    assert all(float(r["error"]) > 0 and float(r["estimate"]) > 0 for r in rows)
+    assert all(int(r["dofs"]) > 0 for r in rows)
+    # Refinement columns are filled in rounds that refined, empty in the last one.
+    assert all(
+        int(r["marked_edges"]) > 0 and int(r["splits"]) >= int(r["marked_edges"]) for r in rows[:-1]
+    )
+    assert rows[-1]["marked_edges"] == "" and rows[-1]["stop"] == "rounds"
+    # Each round's elements are the previous round's refinement.
+    dofs = [int(r["dofs"]) for r in rows]
+    assert dofs == sorted(dofs) and len(set(dofs)) == 4
+    doc = json.loads((tmp_path / "history.json").read_text())
+    assert doc["columns"] == list(COLUMNS + EXTRA_COLUMNS)
+    assert [r["dofs"] for r in doc["rows"]] == dofs
+    assert doc["stop"] == "rounds"
+    for k in range(4):
+        mesh = meshio.read(tmp_path / f"round_{k:03d}.vtu")
+        assert len(mesh.points) == int(rows[k]["dofs"])  # Q1: one DOF per vertex
+        assert {"u", "u_exact"} <= set(mesh.point_data)
+        assert "eta" in mesh.cell_data
+        assert (tmp_path / "state" / f"round_{k:03d}.npz").exists()
+    assert "u_transferred" in meshio.read(tmp_path / "round_001.vtu").point_data
+    assert not list(tmp_path.glob("*.part")) and not list(tmp_path.glob(".*"))
+
+
+def test_transferred_field_is_written_next_to_the_new_solution(case, tmp_path):
+    adapt(case.problem, case.mesh, rounds=3, out=tmp_path)
+    m = meshio.read(tmp_path / "round_002.vtu")
+    # The previous solution on the new mesh is close to the new one (same problem).
+    u, prev = m.point_data["u"], m.point_data["u_transferred"]
+    assert np.abs(u - prev).max() < 0.1 * np.abs(u).max()
+    assert np.abs(u - prev).max() > 0
+
+
+def test_no_outputs_without_out(case):
+    result = adapt(case.problem, case.mesh, rounds=2)
+    assert result.out is None and len(result.rows) == 2
+
+
+def test_stopping_rules(case):
+    tol = adapt(case.problem, case.mesh, rounds=10, tol=10.0)
+    assert tol.stop == "tolerance" and len(tol.rows) == 1
+    budget = adapt(case.problem, case.mesh, rounds=30, max_dofs=400)
+    assert budget.stop == "max_dofs"
+    assert max(r["dofs"] for r in budget.rows) <= 400
+    # The last round refined, and its mesh would have exceeded the budget.
+    assert budget.rows[-1]["splits"] is not None
+    cells = adapt(case.problem, case.mesh, rounds=30, max_elements=300)
+    assert cells.stop == "max_elements"
+    assert max(r["elements"] for r in cells.rows) <= 300
+
+
+def test_uniform_refinement_quadruples(case):
+    result = adapt(case.problem, case.mesh, rounds=3, uniform=True)
+    elements = [r["elements"] for r in result.rows]
+    assert elements == [12, 48, 192]
+    assert all(r["y"] == 0 for r in result.rows[:-1])
+
+
+def test_progress_bar(case, capsys):
+    adapt(case.problem, case.mesh, rounds=2, progress=True)
+    assert "adapt" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------
+# Resume
+# ---------------------------------------------------------------------------
+
+
+def test_resume_gives_the_uninterrupted_history(case, tmp_path):
+    full = adapt(case.problem, case.mesh, rounds=4, out=tmp_path / "full")
+    adapt(case.problem, case.mesh, rounds=2, out=tmp_path / "cut")
+    resumed = adapt(case.problem, case.mesh, rounds=4, out=tmp_path / "cut", resume=True)
+    assert strip(resumed.rows) == strip(full.rows)
+    a = read_csv(tmp_path / "full" / "history.csv")
+    b = read_csv(tmp_path / "cut" / "history.csv")
+    assert strip(a) == strip(b)
+    np.testing.assert_array_equal(resumed.solution.u, full.solution.u)
+    np.testing.assert_array_equal(resumed.mesh.p, full.mesh.p)
+
+
+@dataclass(frozen=True, eq=False)
+class Interrupting:
+    """Wraps a problem; raises KeyboardInterrupt in the solve of round ``at``."""
+
+    inner: object
+    at: int
+    calls: list
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def solve(self, mesh):
+        self.calls.append(mesh.t.shape[1])
+        if len(self.calls) == self.at + 1:
+            raise KeyboardInterrupt
+        return self.inner.solve(mesh)
+
+
+def test_interrupted_run_resumes(case, tmp_path):
+    full = adapt(case.problem, case.mesh, rounds=5, out=tmp_path / "full")
+    problem = Interrupting(case.problem, at=3, calls=[])
+    with pytest.raises(KeyboardInterrupt):
+        adapt(problem, case.mesh, rounds=5, out=tmp_path / "cut")
+    assert len(read_csv(tmp_path / "cut" / "history.csv")) == 3  # rounds 0-2 kept
+    # A write killed half way leaves a temporary file behind; it must be ignored.
+    (tmp_path / "cut" / "state" / ".round_003.npz.abc.part").write_bytes(b"garbage")
+    resumed = adapt(case.problem, case.mesh, rounds=5, out=tmp_path / "cut", resume=True)
+    assert strip(resumed.rows) == strip(full.rows)
+
+
+def test_killed_process_resumes(tmp_path):
+    # SIGKILL inside round 3 (no cleanup runs), then resume in this process.
+    out = tmp_path / "run"
+    script = textwrap.dedent(
+        f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from cases.lshape import make_case
+        from fem_adapt.adapt import adapt
+
+        case = make_case("Q1")
+
+        class Killing:
+            def __init__(self, inner):
+                self.inner, self.calls = inner, 0
+            def __getattr__(self, name):
+                return getattr(self.inner, name)
+            def solve(self, mesh):
+                self.calls += 1
+                if self.calls == 4:
+                    os.kill(os.getpid(), signal.SIGKILL)
+                return self.inner.solve(mesh)
+
+        adapt(Killing(case.problem), case.mesh, rounds=5, out={str(out)!r})
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120)
+    assert proc.returncode == -9, proc.stderr.decode()
+    assert len(list((out / "state").glob("round_*.npz"))) == 3
+    case = make_case("Q1")
+    resumed = adapt(case.problem, case.mesh, rounds=5, out=out, resume=True)
+    full = adapt(case.problem, case.mesh, rounds=5)
+    assert strip(resumed.rows) == strip(full.rows)
+
+
+def test_resume_checks_the_options(case, tmp_path):
+    adapt(case.problem, case.mesh, rounds=2, out=tmp_path)
+    with pytest.raises(AdaptError, match="other options") as info:
+        adapt(case.problem, case.mesh, rounds=4, out=tmp_path, resume=True, theta=0.3)
+    assert info.value.stage == "resume"
+
+
+def test_fresh_run_replaces_old_outputs(case, tmp_path):
+    adapt(case.problem, case.mesh, rounds=4, out=tmp_path)
+    adapt(case.problem, case.mesh, rounds=2, out=tmp_path)
+    assert sorted(p.name for p in tmp_path.glob("round_*.vtu")) == [
+        "round_000.vtu",
+        "round_001.vtu",
+    ]
+    assert len(read_csv(tmp_path / "history.csv")) == 2
+
+
+# ---------------------------------------------------------------------------
+# Errors: named round and stage, completed rounds kept
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Failing:
+    """Wraps a problem; from round ``at`` on its solution is NaN."""
+
+    inner: object
+    at: int
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def solve(self, mesh):
+        s = self.inner.solve(mesh)
+        if mesh.t.shape[1] >= self.at:
+            s.u[:] = np.nan
+        return s
+
+
+def test_nan_solution_names_round_and_stage(case, tmp_path):
+    reference = adapt(case.problem, case.mesh, rounds=3)
+    threshold = reference.rows[2]["elements"]
+    with pytest.raises(AdaptError, match=r"round 2, stage solve: .*non-finite") as info:
+        adapt(Failing(case.problem, threshold), case.mesh, rounds=5, out=tmp_path)
+    assert (info.value.round, info.value.stage) == (2, "solve")
+    rows = read_csv(tmp_path / "history.csv")
+    assert len(rows) == 2 and (tmp_path / "round_001.vtu").exists()
+
+
+def test_estimator_of_the_wrong_length(case):
+    def short(solution):
+        m = solution.basis.mesh.t.shape[1]
+        return Indicators(eta=np.ones(m - 1), directional=np.ones((2, m - 1)))
+
+    with pytest.raises(AdaptError, match=r"round 0, stage estimate: .*expected \(12,\)"):
+        adapt(case.problem, case.mesh, rounds=3, estimator=short)
+
+
+def test_empty_mark(case):
+    def zero(solution):
+        m = solution.basis.mesh.t.shape[1]
+        return Indicators(eta=np.zeros(m), directional=np.zeros((2, m)))
+
+    with pytest.raises(AdaptError, match=r"round 0, stage mark: .*no edge") as info:
+        adapt(case.problem, case.mesh, rounds=3, estimator=zero)
+    assert info.value.stage == "mark"
+
+
+def test_invalid_refined_mesh(case):
+    plain = simple_refiner()
+
+    def broken(mesh, split, history, round):
+        refined = plain(mesh, split, history, round)
+        if round == 1:
+            refined.mesh.p[:, -1] += 0.3  # move a new vertex: overlapping cells
+        return refined
+
+    with pytest.raises(AdaptError, match=r"round 1, stage validate") as info:
+        adapt(case.problem, case.mesh, rounds=4, refine=broken)
+    assert info.value.stage == "validate"
+
+
+def test_refine_failure(case):
+    def failing(mesh, split, history, round):
+        raise ValueError("no luck")
+
+    with pytest.raises(AdaptError, match=r"round 0, stage refine: ValueError: no luck"):
+        adapt(case.problem, case.mesh, rounds=2, refine=failing)
+
+
+# ---------------------------------------------------------------------------
+# The refinement step
+# ---------------------------------------------------------------------------
+
+
+def test_refine_callable_receives_history_and_previous(case):
+    seen = []
+    plain = simple_refiner()
+
+    def refine(mesh, split, history, round, previous=None):
+        seen.append((round, history, previous))
+        return plain(mesh, split, history, round)
+
+    adapt(case.problem, case.mesh, rounds=3, refine=refine)
+    assert [s[0] for s in seen] == [0, 1]
+    assert seen[0][1] is None and seen[0][2] is None
+    assert isinstance(seen[1][1], MeshHistory)
+    assert seen[1][2] is not None and seen[1][2].history is seen[1][1]
+
+
+def test_square_faces():
+    mesh = grid(2, 2)
+    assert square_faces(None, 4).all()
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    split = np.flatnonzero((mid[0] < 0.5) & (mid[1] < 0.5))  # one cell, 1-to-4 + closure
+    r = apply_refinement(mesh, solve(formulate(mesh, split, c=1.0)))
+    sq = square_faces(r.history, r.mesh.t.shape[1])
+    assert sq[r.template == 3].all() and sq[r.template == 0].all()
+    # Of the three children of a y-configuration one is a quarter square, two are kites.
+    y = r.template == 2
+    assert y.any() and sq[y].sum() * 3 == y.sum()
+    # Expensive y-configurations: strips of 1-to-2 splits, whose halves are not squares.
+    strips = apply_refinement(mesh, solve(formulate(mesh, split, c=100.0)))
+    halves = strips.template == 1
+    assert halves.any() and not square_faces(strips.history, strips.mesh.t.shape[1])[halves].any()
+
+
+def test_default_refiner_keeps_y_configurations_out_of_earlier_ones(case):
+    plain = simple_refiner()
+    y_in = []
+
+    def refine(mesh, split, history, round):
+        refined = plain(mesh, split, history, round)
+        faces = refined.solution.y[:, 0]
+        y_in.append(square_faces(history, mesh.t.shape[1])[faces].all())
+        return refined
+
+    result = adapt(case.problem, case.mesh, rounds=7, refine=refine)
+    assert all(y_in) and len(y_in) == 6
+    assert min(r["min_angle_deg"] for r in result.rows) >= 44.99
+
+
+def test_edge_threshold_marking(case):
+    # The roof example's rule through mark_edges: split edges carrying much flux.
+    def strong_edges(solution, indicators):
+        values = edge_flux(solution)
+        return edges_above(values, 0.5 * values.max())
+
+    result = adapt(case.problem, case.mesh, rounds=3, mark_edges=strong_edges)
+    assert all(r["marked_edges"] > 0 for r in result.rows[:-1])
+
+
+# ---------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------
+
+
+def test_cli_run(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "lshape", "--out", str(out), "--rounds", "3"]) == 0
+    printed = capsys.readouterr().out
+    assert "energy error" in printed and "rate" in printed
+    for name in ("history.csv", "history.json", "convergence.png", "round_002.vtu"):
+        assert (out / name).exists(), name
+    assert main(["run", "lshape", "--out", str(out), "--rounds", "4", "--resume", "--quiet"]) == 0
+    assert len(read_csv(out / "history.csv")) == 4
+    assert capsys.readouterr().out == ""
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["run", "nosuchcase", "--out", "X"], "unknown case 'nosuchcase'; available cases: lshape"),
+        (["run", "lshape", "--out", "X", "--element", "Q3"], "invalid choice"),
+        (["run", "lshape", "--out", "X", "--theta", "2"], "(0, 1]"),
+        (["run", "lshape"], "--out"),
+    ],
+)
+def test_cli_run_errors(tmp_path, capsys, args, message):
+    args = [a.replace("X", str(tmp_path / "o")) for a in args]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fem-adapt: error: ")
+    assert message in err[0]
+
+
+def test_cli_run_reports_adapt_errors(tmp_path, capsys):
+    # Resuming with other options fails with the round and stage in one line.
+    out = tmp_path / "o"
+    assert main(["run", "lshape", "--out", str(out), "--rounds", "2", "--quiet"]) == 0
+    code = main(["run", "lshape", "--out", str(out), "--rounds", "3", "--resume", "--theta", "0.2"])
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fem-adapt: error: round 0, stage resume:") or "stage resume" in err
+
+
+def test_stable_refinement_step_resumes(case, tmp_path):
+    full = adapt(case.problem, case.mesh, rounds=7, refine="stable", out=tmp_path / "a")
+    adapt(case.problem, case.mesh, rounds=4, refine="stable", out=tmp_path / "b")
+    resumed = adapt(
+        case.problem, case.mesh, rounds=7, refine="stable", out=tmp_path / "b", resume=True
+    )
+    assert strip(resumed.rows) == strip(full.rows)
+    assert min(r["min_angle_deg"] for r in full.rows) >= 44.99
+    with np.load(tmp_path / "b" / "state" / "round_005.npz") as data:
+        assert "regions_faces" in data
+    with pytest.raises(AdaptError, match="other options"):
+        adapt(case.problem, case.mesh, rounds=8, out=tmp_path / "b", resume=True)
+
+
+def test_cli_run_stable(tmp_path, capsys):
+    assert main(["run", "lshape", "--out", str(tmp_path), "--rounds", "3", "--stable"]) == 0
+    assert "stable" in capsys.readouterr().out
+    assert json.loads((tmp_path / "history.json").read_text())["options"]["refine"] == "stable"

@@ -1,0 +1,254 @@
+"""Field transfer through the parent map: exact on nested children, nodal elsewhere."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from skfem import CellBasis, ElementQuad1, ElementQuad2, ElementVector
+
+from fem_adapt import InvalidProblemError, apply_refinement, formulate, solve
+from fem_adapt.estimate import reference_basis
+from fem_adapt.meshes import grid, jittered_grid
+from fem_adapt.transfer import NESTED_TEMPLATES, transfer_plan
+
+ELEMENTS = {"Q1": ElementQuad1(), "Q2": ElementQuad2()}
+
+
+def refine(mesh, split, history=None, scheme="simple"):
+    return apply_refinement(
+        mesh, solve(formulate(mesh, split, c=1.0, scheme=scheme)), history=history
+    )
+
+
+def circle_edges(mesh, centre=(0.4, 0.45), radius=0.3):
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    return np.flatnonzero(np.hypot(mid[0] - centre[0], mid[1] - centre[1]) < radius)
+
+
+def column_edges(mesh, x0=0.7):
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    return np.flatnonzero(np.abs(mid[0] - x0) < 0.05)
+
+
+def bilinear(corners, a, b):
+    """Bilinear map of quads ``corners`` (2, 4, M) at reference points a, b (q,)."""
+    w = ((1 - a) * (1 - b), a * (1 - b), a * b, (1 - a) * b)
+    return sum(corners[:, j][:, :, None] * w[j][None, None, :] for j in range(4))
+
+
+@pytest.fixture(scope="module")
+def jittered():
+    return jittered_grid(6, 6, amount=0.3, seed=5)
+
+
+@pytest.fixture(scope="module")
+def cases(jittered):
+    """Refinements with all simple templates: y, 1-to-2 (a column) and 1-to-4."""
+    out = [refine(jittered, circle_edges(jittered)), refine(jittered, column_edges(jittered))]
+    codes = set(np.concatenate([r.template for r in out]).tolist())
+    assert {0, 1, 2, 3} <= codes
+    return out
+
+
+# ---------------------------------------------------------------------------
+# RefinedMesh.local (added to templates.py for the transfer)
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("scheme", ["simple", "three"])
+def test_local_places_children_in_their_parents(jittered, scheme):
+    r = refine(jittered, circle_edges(jittered), scheme=scheme)
+    assert r.local.shape == (2, 4, r.mesh.t.shape[1])
+    assert not r.local.flags.writeable
+    assert r.local.min() >= 0.0 and r.local.max() <= 1.0
+    # Through the parent's bilinear map, the local corners are the children's corners
+    # (first round: vertices are placed by the parents' own maps).
+    parents = jittered.p[:, jittered.t[:, r.parent]]  # (2, 4, M')
+    a, b = r.local
+    w = ((1 - a) * (1 - b), a * (1 - b), a * b, (1 - a) * b)
+    mapped = sum(parents[:, j][:, None, :] * w[j][None] for j in range(4))  # (2, 4, M')
+    np.testing.assert_allclose(mapped, r.mesh.p[:, r.mesh.t], atol=1e-14)
+    # Children tile their parent's reference square.
+    u, v = r.local
+    area = 0.5 * np.abs((u[2] - u[0]) * (v[3] - v[1]) - (v[2] - v[0]) * (u[3] - u[1]))
+    np.testing.assert_allclose(np.bincount(r.parent, weights=area), 1.0, atol=1e-14)
+    copies = r.template == (10 if scheme == "three" else 0)
+    unit = np.array([[0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
+    assert np.array_equal(
+        r.local[:, :, copies], np.broadcast_to(unit[:, :, None], (2, 4, copies.sum()))
+    )
+
+
+def test_local_is_relative_to_the_parent_not_the_origin(jittered):
+    first = refine(jittered, circle_edges(jittered))
+    second = refine(first.mesh, circle_edges(first.mesh, radius=0.15), history=first.history)
+    # param composes down to the original cell; local does not.
+    children = second.template == 3
+    assert children.any()
+    np.testing.assert_allclose(np.ptp(second.local[0, :, children], axis=1), 0.5)
+    assert not np.allclose(second.local, second.history.param)
+
+
+# ---------------------------------------------------------------------------
+# Exactness
+# ---------------------------------------------------------------------------
+
+
+def evaluate_both(r, basis_old, basis_new, u_old, u_new, name, points):
+    """Old field (through parent coordinates) and new field at reference points of children."""
+    phi_new, _, _ = reference_basis(name, points)
+    new = np.einsum("km,kq->mq", u_new[basis_new.element_dofs], phi_new)
+    xp = bilinear(r.local, points[0], points[1])  # (2, M', q) in the parents
+    phi_old, _, _ = reference_basis(name, xp.reshape(2, -1))
+    phi_old = phi_old.reshape(-1, *xp.shape[1:])
+    old = np.einsum("kmq,km->mq", phi_old, u_old[basis_old.element_dofs[:, r.parent]])
+    return old, new
+
+
+@pytest.mark.parametrize("name", ["Q1", "Q2"])
+def test_transfer_is_exact_on_nested_children(jittered, cases, name):
+    rng = np.random.default_rng(7)
+    points = rng.uniform(size=(2, 13))
+    for r in cases:
+        old_b = CellBasis(jittered, ELEMENTS[name])
+        new_b = CellBasis(r.mesh, ELEMENTS[name])
+        u_old = rng.normal(size=old_b.N)
+        plan = transfer_plan(r, old_b, new_b)
+        u_new = plan.apply(u_old)
+        old, new = evaluate_both(r, old_b, new_b, u_old, u_new, name, points)
+        nested = np.isin(r.template, list(NESTED_TEMPLATES))
+        assert np.array_equal(plan.nested, nested)
+        assert np.abs(old - new)[nested].max() < 1e-12
+        # 1-to-3 children are not nested: a generic field is not reproduced inside them.
+        y = r.template == 2
+        if y.any():
+            assert np.abs(old - new)[y].max() > 1e-3
+
+
+@pytest.mark.parametrize("name", ["Q1", "Q2"])
+def test_transfer_is_nodal_interpolation(jittered, cases, name):
+    # Independent check: scikit-fem's point search (fine at this size) evaluates the
+    # old field at the new DOF locations. On y-children of bilinear cells the Q2
+    # edge-midpoint DOFs are not at their template image, so this also checks the
+    # Newton correction of the pull-back.
+    rng = np.random.default_rng(8)
+    for r in cases:
+        old_b = CellBasis(jittered, ELEMENTS[name])
+        new_b = CellBasis(r.mesh, ELEMENTS[name])
+        u_old = rng.normal(size=old_b.N)
+        u_new = transfer_plan(r, old_b, new_b).apply(u_old)
+        expected = old_b.probes(new_b.doflocs) @ u_old
+        assert np.abs(u_new - expected).max() < 1e-11
+
+
+def test_fields_in_the_space_transfer_exactly_everywhere(jittered, cases):
+    # x and y are in Q1, x^2 and x y in Q2 on bilinear cells, including y-children.
+    for r in cases:
+        for name, fields in (("Q1", ("x", "y")), ("Q2", ("x**2", "x*y", "y**2"))):
+            old_b = CellBasis(jittered, ELEMENTS[name])
+            new_b = CellBasis(r.mesh, ELEMENTS[name])
+            plan = transfer_plan(r, old_b, new_b)
+            for f in fields:
+                value = lambda p, f=f: eval(f, {}, {"x": p[0], "y": p[1]})  # noqa: E731
+                got = plan.apply(value(old_b.doflocs))
+                assert np.abs(got - value(new_b.doflocs)).max() < 1e-12, (name, f)
+
+
+def test_vector_fields(jittered, cases):
+    r = cases[0]
+    old_b = CellBasis(jittered, ElementVector(ElementQuad2()))
+    new_b = CellBasis(r.mesh, ElementVector(ElementQuad2()))
+    plan = transfer_plan(r, old_b, new_b)
+    assert plan.shape == (new_b.N, old_b.N)
+
+    def field(basis):
+        x, y = basis.doflocs
+        return np.where(np.arange(basis.N) % 2 == 0, x**2 - y, x * y + 1.0)
+
+    np.testing.assert_allclose(plan.apply(field(old_b)), field(new_b), atol=1e-12)
+    # Several fields at once.
+    stacked = np.column_stack([field(old_b), 2 * field(old_b)])
+    np.testing.assert_allclose(plan.apply(stacked)[:, 1], 2 * field(new_b), atol=1e-12)
+
+
+def test_default_target_numbering_is_the_basis_numbering(jittered, cases):
+    r = cases[0]
+    for elem in (ElementQuad2(), ElementVector(ElementQuad1())):
+        old_b = CellBasis(jittered, elem)
+        u = np.random.default_rng(1).normal(size=old_b.N)
+        with_basis = transfer_plan(r, old_b, CellBasis(r.mesh, elem)).apply(u)
+        without = transfer_plan(r, old_b).apply(u)
+        assert np.array_equal(with_basis, without)
+
+
+def test_second_round_on_an_affine_mesh_is_exact_on_nested_children():
+    # Grid cells are affine: the history placement and the parent map agree.
+    mesh = grid(6, 6)
+    first = refine(mesh, circle_edges(mesh))
+    second = refine(first.mesh, circle_edges(first.mesh, radius=0.2), history=first.history)
+    old_b = CellBasis(first.mesh, ElementQuad2())
+    new_b = CellBasis(second.mesh, ElementQuad2())
+    u_old = np.random.default_rng(3).normal(size=old_b.N)
+    u_new = transfer_plan(second, old_b, new_b).apply(u_old)
+    points = np.random.default_rng(4).uniform(size=(2, 9))
+    old, new = evaluate_both(second, old_b, new_b, u_old, u_new, "Q2", points)
+    nested = np.isin(second.template, list(NESTED_TEMPLATES))
+    assert np.abs(old - new)[nested].max() < 1e-12
+
+
+def test_transfer_errors(jittered, cases):
+    r = cases[0]
+    old_b = CellBasis(jittered, ElementQuad1())
+    plan = transfer_plan(r, old_b)
+    with pytest.raises(InvalidProblemError, match="DOFs"):
+        plan.apply(np.zeros(old_b.N + 1))
+    with pytest.raises(InvalidProblemError, match="same element"):
+        transfer_plan(r, old_b, CellBasis(r.mesh, ElementQuad2()))
+    with pytest.raises(InvalidProblemError, match="cells"):
+        transfer_plan(r, CellBasis(grid(2, 2), ElementQuad1()))
+
+
+def test_transfer_scales_linearly():
+    # No global point search: building the plan for 1.6e5 children takes well under
+    # a second (scikit-fem's probes would build an all-candidates matrix).
+    import time
+
+    mesh = grid(200, 200)
+    r = refine(mesh, np.arange(mesh.facets.shape[1]))
+    old_b = CellBasis(mesh, ElementQuad1())
+    start = time.perf_counter()
+    plan = transfer_plan(r, old_b)
+    elapsed = time.perf_counter() - start
+    u = plan.apply(mesh.p[0])
+    np.testing.assert_allclose(u, r.mesh.p[0], atol=1e-14)
+    assert elapsed < 3.0
+
+
+def test_stable_refinement_transfer_uses_the_region_faces():
+    # Opened y-regions become their parent's 2 x 2 grid: those children straddle the
+    # region's three faces, and only the candidates make the transfer nodal.
+    from fem_adapt.adapt import _region_candidates
+    from fem_adapt.stable import GRID_TEMPLATE_OFFSET, refine_stable
+
+    m0 = jittered_grid(6, 6, amount=0.2, seed=2)
+    first = refine_stable(m0, circle_edges(m0, centre=(0.45, 0.45)), c=1.0)
+    m1 = first.mesh
+    second = refine_stable(
+        m1,
+        circle_edges(m1, centre=(0.45, 0.45), radius=0.2),
+        c=1.0,
+        history=first.history,
+        regions=first.regions,
+    )
+    r = second.refined
+    assert (r.template >= GRID_TEMPLATE_OFFSET).any()
+    candidates = _region_candidates(first, m1.t.shape[1])
+    old_b, new_b = CellBasis(m1, ElementQuad2()), CellBasis(r.mesh, ElementQuad2())
+    u = np.random.default_rng(0).normal(size=old_b.N)
+    expected = old_b.probes(new_b.doflocs) @ u
+    got = transfer_plan(r, old_b, new_b, candidates=candidates).apply(u)
+    assert np.abs(got - expected).max() < 1e-11
+    # Without them, points outside the parent are extrapolated: wrong.
+    assert np.abs(transfer_plan(r, old_b, new_b).apply(u) - expected).max() > 1e-2
+    with pytest.raises(InvalidProblemError, match="candidates"):
+        transfer_plan(r, old_b, new_b, candidates=candidates[:-1])
