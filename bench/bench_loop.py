@@ -132,7 +132,7 @@ def dofs_for(result, norm: float, target: float = 0.01) -> tuple[int | None, flo
     return int(dofs[i]), float(np.exp(x))
 
 
-def one_percent(quick: bool) -> list[str]:
+def one_percent() -> list[str]:
     case = make_case("Q1")
     runs = [
         ("adaptive Q1 (simple)", dict()),
@@ -171,7 +171,7 @@ def one_percent(quick: bool) -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="up to 1e5 elements")
-    parser.add_argument("--max-elements", type=float, default=1.2e6)
+    parser.add_argument("--max-elements", type=float, default=2e6)
     parser.add_argument("--stable-max", type=float, default=2.5e5, help="stable runs up to this")
     parser.add_argument("--out", default=str(HERE / "RESULTS_loop.md"))
     args = parser.parse_args()
@@ -204,7 +204,7 @@ def main() -> None:
         print("\n".join(table), flush=True)
         out += [f"## Rounds: {name}", "", *table, "", f"Total wall time {total:.0f} s.", ""]
     print("== DOFs for 1% energy error", flush=True)
-    out += ["## DOFs to reach 1% energy error (L-shape, Q1)", "", *one_percent(args.quick), ""]
+    out += ["## DOFs to reach 1% energy error (L-shape, Q1)", "", *one_percent(), ""]
     Path(args.out).write_text("\n".join(out) + "\n", encoding="utf-8")
     print(f"wrote {args.out}")
 

@@ -267,10 +267,16 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
         _relocate(mesh_old, cell, xp, target, candidates)
     phi, _, _ = reference_basis(name, xp)  # (n_local_old, N_new)
     cols = old_dofs[:, cell]  # (n_local_old, N_new)
-    rows = np.broadcast_to(np.arange(n_new), phi.shape)
-    # Lagrange functions vanish at most nested points; drop round-off zeros.
-    keep = np.abs(phi) > 1e-14
-    matrix = csr_matrix((phi[keep], (rows[keep], cols[keep])), shape=(n_new, n_old))
-    nested = np.isin(np.asarray(refined.template), list(NESTED_TEMPLATES))
+    # Lagrange functions vanish at most nested points; drop round-off zeros. Row j
+    # holds the kept entries of column j of phi: build the CSR arrays directly
+    # (a COO matrix would sort all entries).
+    keep = np.abs(phi) > 1e-14  # (n_local_old, N_new)
+    indptr = np.zeros(n_new + 1, dtype=np.int64)
+    np.cumsum(keep.sum(axis=0), out=indptr[1:])
+    mask = keep.T  # row-major over (new DOF, local old DOF)
+    matrix = csr_matrix((phi.T[mask], cols.T[mask], indptr), shape=(n_new, n_old))
+    table = np.zeros(256, dtype=bool)
+    table[list(NESTED_TEMPLATES)] = True
+    nested = table[np.asarray(refined.template, dtype=np.int64) & 0xFF]
     nested.setflags(write=False)
     return TransferPlan(matrix=matrix, n_components=dim, nested=nested)

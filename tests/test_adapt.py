@@ -421,3 +421,13 @@ def test_cli_run_stable(tmp_path, capsys):
     assert main(["run", "lshape", "--out", str(tmp_path), "--rounds", "3", "--stable"]) == 0
     assert "stable" in capsys.readouterr().out
     assert json.loads((tmp_path / "history.json").read_text())["options"]["refine"] == "stable"
+
+
+def test_resume_with_fewer_rounds_is_an_error(case, tmp_path):
+    adapt(case.problem, case.mesh, rounds=4, out=tmp_path)
+    with pytest.raises(AdaptError, match="already completed 3 rounds") as info:
+        adapt(case.problem, case.mesh, rounds=2, out=tmp_path, resume=True)
+    assert info.value.stage == "resume"
+    # The same number of rounds recomputes the last (stopped) round only.
+    again = adapt(case.problem, case.mesh, rounds=4, out=tmp_path, resume=True)
+    assert len(again.rows) == 4
