@@ -213,6 +213,16 @@ class QuadTopology:
         return idx
 
 
+def _strips(face_edges: np.ndarray, n_edges: int) -> tuple[int, np.ndarray]:
+    """Strip (chord) id of every edge: edges joined through opposite sides of faces."""
+    links = np.concatenate([face_edges[[0, 2]], face_edges[[1, 3]]], axis=1)
+    graph = coo_matrix(
+        (np.ones(links.shape[1], dtype=np.int8), (links[0], links[1])), shape=(n_edges, n_edges)
+    )
+    n_strips, strips = connected_components(graph, directed=False)
+    return int(n_strips), strips
+
+
 def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTopology:
     """Build the topology of a quad mesh.
 
@@ -273,11 +283,7 @@ def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTo
         )
     cross = corner_cross_products(p, t[:, :1])
     orientation = 1 if cross[0, 0] > 0 else -1
-    links = np.concatenate([face_edges[[0, 2]], face_edges[[1, 3]]], axis=1)
-    graph = coo_matrix(
-        (np.ones(links.shape[1], dtype=np.int8), (links[0], links[1])), shape=(n_edges, n_edges)
-    )
-    n_strips, strips = connected_components(graph, directed=False)
+    n_strips, strips = _strips(face_edges, n_edges)
     arrays = (p, t, edges, face_edges, edge_faces, edge_local, boundary, strips)
     _frozen(*arrays)
     return QuadTopology(
@@ -328,12 +334,7 @@ def sub_topology(topo: QuadTopology, faces: np.ndarray) -> tuple[QuadTopology, n
     local0 = np.where(a0, k0[edge_ids], k1[edge_ids])
     local1 = np.where(both, k1[edge_ids], -1)
     face_edges = emap[topo.face_edges[:, faces]]
-    n_edges = edge_ids.size
-    links = np.concatenate([face_edges[[0, 2]], face_edges[[1, 3]]], axis=1)
-    graph = coo_matrix(
-        (np.ones(links.shape[1], dtype=np.int8), (links[0], links[1])), shape=(n_edges, n_edges)
-    )
-    n_strips, strips = connected_components(graph, directed=False)
+    n_strips, strips = _strips(face_edges, edge_ids.size)
     t = np.ascontiguousarray(topo.t[:, faces])
     edges = np.ascontiguousarray(topo.edges[:, edge_ids])
     edge_faces = np.vstack([first, second])
