@@ -229,6 +229,10 @@ def min_tjoin(
         if localize:
             dist = dijkstra(graph, directed=False, indices=odd, limit=r, min_only=True)
             inside = np.isfinite(dist)
+            if inside.sum() > 0.4 * g.n_nodes:
+                # Most of the graph already: one solve of all of it beats more doublings.
+                localize = False
+                inside[:] = True
         else:
             inside = np.ones(g.n_nodes, dtype=bool)
         inside[g.boundary_node] = False
