@@ -95,23 +95,27 @@ def run_rounds(refiner, n0: int, max_elements: int):
 
 def rounds_table(result, parts, min_elements: int) -> list[str]:
     head = (
-        "| round | elements | DOFs | solve s | estimate s | mark s | refine s (formulate"
-        " + refinement solve + apply) | validate s | transfer s | (refine + transfer) / solve |"
-        " refine us/elem | transfer us/elem | solve us/elem |"
+        "| round | elements | DOFs | refined to | solve s | estimate s | mark s | refine s"
+        " (formulate + refinement solve + apply) | validate s | transfer s |"
+        " (refine + transfer) / solve | (formulate + apply + transfer) / solve |"
+        " formulate + apply us/new elem | transfer us/new elem | solve us/elem |"
     )
-    lines = [head, "|" + "---|" * 13]
+    lines = [head, "|" + "---|" * 15]
     for r in result.rows:
         if r["elements"] < min_elements or r["t_refine"] is None:
             continue
         p = parts.get(r["round"], {})
-        m = r["elements"]
+        m, new = r["elements"], r["refined_elements"]
         ratio = (r["t_refine"] + r["t_transfer"]) / r["t_solve"]
+        local = p.get("formulate", 0) + p.get("apply", 0)
+        ratio_local = (local + r["t_transfer"]) / r["t_solve"]
         lines.append(
-            f"| {r['round']} | {m} | {r['dofs']} | {r['t_solve']:.2f} | {r['t_estimate']:.2f} | "
-            f"{r['t_mark']:.3f} | {r['t_refine']:.2f} ({p.get('formulate', 0):.2f} + "
-            f"{p.get('tjoin', 0):.2f} + {p.get('apply', 0):.2f}) | {r['t_validate']:.2f} | "
-            f"{r['t_transfer']:.2f} | {100 * ratio:.0f}% | {1e6 * r['t_refine'] / m:.1f} | "
-            f"{1e6 * r['t_transfer'] / m:.2f} | {1e6 * r['t_solve'] / m:.1f} |"
+            f"| {r['round']} | {m} | {r['dofs']} | {new} | {r['t_solve']:.2f} | "
+            f"{r['t_estimate']:.2f} | {r['t_mark']:.3f} | {r['t_refine']:.2f} "
+            f"({p.get('formulate', 0):.2f} + {p.get('tjoin', 0):.2f} + {p.get('apply', 0):.2f})"
+            f" | {r['t_validate']:.2f} | {r['t_transfer']:.2f} | {100 * ratio:.0f}% | "
+            f"{100 * ratio_local:.0f}% | {1e6 * local / new:.2f} | "
+            f"{1e6 * r['t_transfer'] / new:.2f} | {1e6 * r['t_solve'] / m:.1f} |"
         )
     return lines
 

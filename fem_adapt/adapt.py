@@ -90,6 +90,7 @@ COLUMNS: tuple[str, ...] = (
 EXTRA_COLUMNS: tuple[str, ...] = (
     "vertices",
     "marked_elements",
+    "refined_elements",
     "relative_error",
     "efficiency",
     "t_error",
@@ -97,7 +98,8 @@ EXTRA_COLUMNS: tuple[str, ...] = (
     "t_write",
     "stop",
 )
-"""Further columns: ``relative_error = error / exact_norm``, ``efficiency =
+"""Further columns: ``refined_elements`` the size of the refined mesh (the next
+round's ``elements``), ``relative_error = error / exact_norm``, ``efficiency =
 estimate / error``, ``t_validate`` the validation of the refined mesh (not in
 ``t_refine``), ``stop`` names the reason in the last round."""
 
@@ -694,6 +696,7 @@ def _refine(refine_fn, state: _State, split, k: int, options: AdaptOptions, row:
             reference=mesh,
             mandatory_pairs=mesh.facets[:, split].T,
         )
+    row["refined_elements"] = int(refined.mesh.t.shape[1])
     sol = getattr(refined, "solution", None)
     row["splits"] = int(sol.n_splits) if sol is not None else None
     row["y"] = int(sol.n_y) if sol is not None else int(getattr(refined, "n_y_regions", 0))
