@@ -40,6 +40,9 @@ BACKENDS = ("fusion-blossom", "pymatching")
 # fusion-blossom stores weights as 32-bit integers; keep every sum well inside.
 _WEIGHT_BUDGET = 2**29
 
+# ``reduce="auto"`` contracts the graph when this share of its nodes has degree <= 2.
+_REDUCE_FRACTION = 0.2
+
 
 def _integer_scale(weights: np.ndarray, total: float) -> tuple[int, bool]:
     """A factor q making ``q * weights`` integers, and whether that is exact.
@@ -74,6 +77,163 @@ def _dedupe(a: np.ndarray, b: np.ndarray, w: np.ndarray, n: int) -> np.ndarray:
     first = np.ones(order.size, dtype=bool)
     first[1:] = key[order[1:]] != key[order[:-1]]
     return order[first]
+
+
+def _edge_degrees(n: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return np.bincount(u, minlength=n) + np.bincount(v, minlength=n)
+
+
+def _series_step(
+    n: int, u: np.ndarray, v: np.ndarray, w: np.ndarray, through: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Replace each run of ``through`` nodes (degree 2) by one edge; see :func:`_reduce`.
+
+    Returns the new ``u, v, w`` and, per old edge, its new edge or -1.
+    """
+    in_u, in_v = through[u], through[v]
+    inner = in_u & in_v
+    _, lab = connected_components(
+        coo_matrix((np.ones(int(inner.sum()), dtype=np.int8), (u[inner], v[inner])), shape=(n, n)),
+        directed=False,
+    )
+    run = in_u | in_v
+    run_of_edge = np.where(in_u, lab[u], lab[v])
+    # Each path of through nodes has exactly two edges out; a cycle has none.
+    out = np.flatnonzero(in_u ^ in_v)
+    out = out[np.argsort(run_of_edge[out], kind="stable")]
+    end = np.where(in_u[out], v[out], u[out])
+    first, second = out[0::2], out[1::2]
+    runs = run_of_edge[first]
+    if not np.array_equal(runs, run_of_edge[second]):  # pragma: no cover - invariant
+        raise SolverError("internal error: a run of degree-2 nodes without two ends")
+    a, b = end[0::2], end[1::2]
+    run_weight = np.bincount(run_of_edge[run], weights=w[run], minlength=n)[runs]
+    direct = np.flatnonzero(~run)
+    new_u = np.concatenate([u[direct], a])
+    new_v = np.concatenate([v[direct], b])
+    new_w = np.concatenate([w[direct], run_weight])
+    index_of_run = np.full(n, -1, dtype=np.int64)
+    index_of_run[runs] = direct.size + np.arange(runs.size)
+    new_edge = np.where(run, index_of_run[run_of_edge], -1)
+    new_edge[direct] = np.arange(direct.size)
+    return new_u, new_v, new_w, new_edge
+
+
+def _reduce(g: StripGraph) -> tuple[StripGraph, np.ndarray, np.ndarray, float]:
+    """Shrink ``g`` to its branch nodes without changing its minimum T-joins.
+
+    Three exact reductions for non-negative weights, repeated while they apply:
+
+    * a node of degree 1 in T is left odd without its edge, so the edge is in
+      every T-join: it is taken, and the parity of its other end flips;
+    * a node outside T of degree 1 is in no T-join (it would be left odd), so it
+      goes with its edge;
+    * a node outside T of degree 2 is in a T-join with both its edges or with
+      neither, so a run of such nodes becomes one edge weighing the run's sum
+      (a closed run is in no minimum T-join and goes).
+
+    Loops and all but the cheapest of parallel edges go too. Adaptive marks
+    give strip graphs that are mostly such runs and leaves (strips crossing
+    faces where no y may turn), so this removes most nodes before the matching.
+
+    Returns
+    -------
+    reduced : StripGraph
+        ``label`` is the identity; ``node_face`` maps reduced nodes to faces;
+        ``odd`` is T after the forced edges.
+    group : (K,) int array
+        For each edge of ``g``, the edge of ``reduced`` it is part of, or -1.
+    forced : (K,) bool array
+        Edges of ``g`` in every T-join.
+    forced_weight : float
+        Their total weight.
+    """
+    n = g.n_nodes
+    u, v, w = g.u, g.v, g.weight
+    group = np.arange(u.size, dtype=np.int64)
+    odd = g.odd.copy()
+    forced = np.zeros(u.size, dtype=bool)
+    forced_weight = 0.0
+    free = np.zeros(n, dtype=bool)
+    free[g.boundary_node] = True
+    nodes = np.arange(n)  # original id of each current node
+
+    def relabel(new_edge: np.ndarray) -> np.ndarray:
+        return np.where(group >= 0, new_edge[np.maximum(group, 0)], -1)
+
+    def keep_only(keep: np.ndarray) -> None:
+        nonlocal u, v, w, group
+        new_edge = np.full(u.size, -1, dtype=np.int64)
+        new_edge[keep] = np.arange(int(keep.sum()))
+        u, v, w = u[keep], v[keep], w[keep]
+        group = relabel(new_edge)
+
+    for _ in range(200):
+        deg = _edge_degrees(n, u, v)
+        leaf = (deg == 1) & ~free
+        changed = False
+        if leaf.any():
+            take = (leaf & odd)[u] | (leaf & odd)[v]
+            taken = np.flatnonzero(take)
+            forced |= (group >= 0) & take[np.maximum(group, 0)]
+            forced_weight += float(w[taken].sum())
+            flips = np.bincount(u[taken], minlength=n) + np.bincount(v[taken], minlength=n)
+            odd ^= flips % 2 == 1
+            odd[free] = False
+            keep_only(~(take | leaf[u] | leaf[v]))
+            deg = _edge_degrees(n, u, v)
+            changed = True
+        through = (deg == 2) & ~odd & ~free
+        if through.any():
+            u, v, w, new_edge = _series_step(n, u, v, w, through)
+            group = relabel(new_edge)
+            changed = True
+            # Runs may close into loops or run parallel: loops never help, and of
+            # parallel edges only the cheapest can.
+            keep = np.zeros(u.size, dtype=bool)
+            keep[_dedupe(u, v, w, n)] = True
+            keep &= u != v
+            if not keep.all():
+                keep_only(keep)
+        if not changed:
+            break
+        # Renumber the nodes still in play (free node last) so later passes cost
+        # what is left, not the whole graph.
+        deg = _edge_degrees(n, u, v)
+        alive = ((deg > 0) | odd) & ~free
+        if alive.sum() < 0.5 * n:
+            index = np.full(n, -1, dtype=np.int64)
+            index[alive] = np.arange(int(alive.sum()))
+            index[free] = int(alive.sum())
+            u, v = index[u], index[v]
+            odd = np.append(odd[alive], False)
+            nodes = np.append(nodes[alive], nodes[free])
+            n = nodes.size
+            free = np.zeros(n, dtype=bool)
+            free[-1] = True
+    if u is g.u:  # nothing to reduce (every face may turn, as on a first round)
+        return g, group, forced, 0.0
+
+    deg = _edge_degrees(n, u, v)
+    alive = ((deg > 0) | odd) & ~free
+    keep_nodes = np.append(np.flatnonzero(alive), np.flatnonzero(free))
+    index = np.full(n, -1, dtype=np.int64)
+    index[keep_nodes] = np.arange(keep_nodes.size)
+    ru, rv = index[u], index[v]
+    b = keep_nodes.size - 1
+    swap = ru == b
+    ru, rv = np.where(swap, rv, ru), np.where(swap, ru, rv)
+    reduced = StripGraph(
+        n_nodes=int(keep_nodes.size),
+        u=ru,
+        v=rv,
+        weight=w,
+        label=np.arange(u.size, dtype=np.int64),
+        face=np.empty(0, dtype=np.int64),
+        odd=odd[keep_nodes],
+        node_face=g.node_face[nodes[keep_nodes]],
+    )
+    return reduced, group, forced, forced_weight
 
 
 def _infeasible(problem: RefinementProblem, faces: np.ndarray) -> InfeasibleRefinementError:
@@ -188,6 +348,7 @@ def min_tjoin(
     backend: str = "fusion-blossom",
     localize: bool = True,
     radius: float | None = None,
+    reduce: bool | str = "auto",
 ) -> tuple[np.ndarray, float, dict]:
     """Minimum T-join of a strip graph with non-negative weights.
 
@@ -214,6 +375,22 @@ def min_tjoin(
         return np.empty(0, dtype=np.int64), 0.0, info
     q, exact = _integer_scale(g.weight, float(g.weight.sum()))
     match = _match_fusion if backend == "fusion-blossom" else _match_pymatching
+    max_weight = float(g.weight.max(initial=1.0))
+    if reduce == "auto":
+        # Worth a pass only where runs are common (y barred from many faces); on a
+        # first round nearly every node branches through its turn edge.
+        deg = _edge_degrees(g.n_nodes, g.u, g.v)
+        reduce = bool(np.count_nonzero(deg <= 2) > _REDUCE_FRACTION * g.n_nodes)
+    forced = np.zeros(g.u.size, dtype=bool)
+    forced_weight = 0.0
+    group = np.arange(g.u.size, dtype=np.int64)
+    if reduce:
+        g, group, forced, forced_weight = _reduce(g)
+    odd = np.flatnonzero(g.odd)
+    info.update(reduced_nodes=g.n_nodes, reduced_edges=int(g.u.size))
+    if odd.size == 0:
+        info.update(rounds=0, subgraph_nodes=0, odd_nodes=0, scale=q, exact_costs=exact)
+        return np.flatnonzero(forced), forced_weight, info
     if localize:
         not_b = g.v != g.boundary_node
         graph = coo_matrix(
@@ -222,7 +399,7 @@ def min_tjoin(
         ).tocsr()
         # A pair joined through a y costs about c plus a few splits while escaping
         # costs the radius twice, so about c / 2 certifies typical instances at once.
-        r = radius if radius is not None else 4.0 + 0.5 * float(g.weight.max(initial=1.0))
+        r = radius if radius is not None else 4.0 + 0.5 * max_weight
     rounds = 0
     while True:
         rounds += 1
@@ -266,7 +443,10 @@ def min_tjoin(
         scale=q,
         exact_costs=exact,
     )
-    return sub.edge[used], dual, info
+    in_join = np.zeros(g.u.size, dtype=bool)
+    in_join[sub.edge[used]] = True
+    joined = forced | ((group >= 0) & in_join[np.maximum(group, 0)])
+    return np.flatnonzero(joined), dual + forced_weight, info
 
 
 class _Unmatchable(Exception):
@@ -280,6 +460,7 @@ def solve_tjoin(
     backend: str = "fusion-blossom",
     localize: bool = True,
     radius: float | None = None,
+    reduce: bool | str = "auto",
 ) -> RefinementSolution:
     """Solve a per-face-cost problem exactly as a minimum T-join.
 
@@ -295,6 +476,10 @@ def solve_tjoin(
     radius : float, optional
         First ball radius; by default ``4 + max(c) / 2``; it doubles until
         the certificate holds.
+    reduce : bool or "auto"
+        Contract runs of degree-2 nodes and prune dangling ones first (exact, see
+        :func:`_reduce`); ``"auto"`` (default) does so when at least a fifth of
+        the nodes could go; False matches on the strip graph as built.
 
     Returns
     -------
@@ -314,7 +499,9 @@ def solve_tjoin(
     start = time.perf_counter()
     g = strip_graph(problem)
     try:
-        used, dual, info = min_tjoin(g, backend=backend, localize=localize, radius=radius)
+        used, dual, info = min_tjoin(
+            g, backend=backend, localize=localize, radius=radius, reduce=reduce
+        )
     except _Unmatchable as err:
         raise _infeasible(problem, err.faces) from None
     labels = g.label[used]

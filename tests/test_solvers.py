@@ -187,6 +187,46 @@ def test_localized_tjoin_equals_full_graph(n, c, seed, scheme):
     assert small_ball.info["subgraph_nodes"] <= full.info["subgraph_nodes"]
 
 
+@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@given(instances(), st.sampled_from([0.3, 0.7, 0.95, 1.0]), st.integers(0, 2**32 - 1))
+def test_series_reduction_keeps_the_optimum(instance, no_y_density, seed):
+    """Contracting degree-2 runs and pruning dangling nodes changes no optimum.
+
+    Dense no-y masks (adaptive rounds) make the strip graph mostly such runs.
+    """
+    topo, mandatory, c, forbid, _ = instance
+    no_y = np.random.default_rng(seed).random(topo.n_faces) < no_y_density
+    problem = formulate(topo, mandatory, c=c, forbid=forbid, no_y=no_y)
+    try:
+        plain = solve_tjoin(problem, reduce=False, localize=False)
+    except InfeasibleRefinementError:
+        with pytest.raises(InfeasibleRefinementError):
+            solve_tjoin(problem)
+        return
+    for kw in ({}, {"localize": False}, {"backend": "pymatching"}):
+        reduced = solve_tjoin(problem, reduce=True, **kw)
+        assert reduced.objective == pytest.approx(plain.objective)
+        assert reduced.bound == pytest.approx(plain.objective)
+        assert evaluate(problem, reduced.split)[0] == pytest.approx(plain.objective)
+
+
+def test_series_reduction_shrinks_strip_graphs_without_turns():
+    """On a grid where y may go only into a few faces, runs vanish from the graph."""
+    m = grid(60, 60)
+    topo = quad_topology(m.p, m.t)
+    rng = np.random.default_rng(3)
+    mandatory = rng.random(topo.n_edges) < 0.01
+    no_y = rng.random(topo.n_faces) < 0.97
+    problem = formulate(topo, mandatory, c=2.0, no_y=no_y)
+    reduced = solve_tjoin(problem)
+    plain = solve_tjoin(problem, reduce=False, localize=False)
+    ref = solve(problem, "milp", time_limit=60)
+    assert reduced.info["reduced_nodes"] < 0.25 * reduced.info["graph_nodes"]
+    assert reduced.objective == pytest.approx(plain.objective)
+    if ref.optimal:
+        assert reduced.objective == pytest.approx(ref.objective)
+
+
 def test_cylinder_row_of_table_1():
     """Paper Table 1, "Cylinder (15)": 19 x 16 quads, one loop mandatory, c = 1."""
     mesh, inner = annulus(19, 16)
