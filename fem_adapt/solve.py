@@ -25,7 +25,7 @@ def solve(
     method: Method = "auto",
     *,
     time_limit: float = 60.0,
-    backend: str = "fusion-blossom",
+    backend: str = "auto",
 ) -> RefinementSolution:
     """Solve a refinement problem.
 

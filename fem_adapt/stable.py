@@ -43,7 +43,7 @@ from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError,
 from .formulation import RefinementProblem, formulate, indicators
 from .milp import RowBuilder
 from .stripgraph import TURN, StripGraph
-from .tjoin import _Unmatchable, min_tjoin
+from .tjoin import _integer_scale, _Unmatchable, min_tjoin
 from .topology import QuadTopology, sub_topology
 
 __all__ = [
@@ -820,10 +820,98 @@ def _propagate(problem: StableProblem, state: np.ndarray) -> np.ndarray | None:
         state = new
 
 
-def _relaxation(problem: StableProblem, state: np.ndarray, backend: str):
-    g, reg, constant = _stable_graph(problem, state)
-    used, _, info = min_tjoin(g, backend=backend)
+_INNER_SLOTS = [S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1]
+#: Lagrangian pairs per region: its six inner slots and its grid's two X edges.
+_PAIRS = len(_INNER_SLOTS) + 2
+#: Multipliers live on this grid so that every weight scales exactly to integers.
+_MU_GRID = 64.0
+
+
+@dataclass(frozen=True, eq=False)
+class _Relaxed:
+    """One relaxation solve: the refinement it gives and its Lagrangian terms."""
+
+    split: np.ndarray
+    opened: np.ndarray
+    x: np.ndarray
+    value: float  # the refinement's cost without multipliers (a true cost when feasible)
+    bound: float  # the Lagrangian value: a lower bound for the node
+    touched: np.ndarray  # regions whose grid is used but that are not opened
+    subgradient: np.ndarray  # (R * _PAIRS,) y_e - o_R on the pairs in play, else 0
+    slack: np.ndarray  # (R,) sum of mu * (o_R - y_e) per region
+    info: dict
+
+
+def _lagrange_pairs(problem: StableProblem, g: StripGraph, reg: np.ndarray, state: np.ndarray):
+    """Pairs (region, graph edge) of the valid constraints ``y_e <= o_R``.
+
+    A region that is not opened keeps all its edges unsplit, so each of its inner
+    edges (and its grid's X edges) may only be used when it is opened. Only free
+    regions with a lambda edge take part (the others have ``o_R`` fixed).
+    Returns the global pair ids, their graph edges, and each region's lambda edge.
+    """
     r = problem.n_regions
+    lam = np.full(r, -1, dtype=np.int64)
+    le = np.flatnonzero(g.label == LABEL_LAMBDA)
+    lam[reg[le]] = le
+    in_play = (state == FREE) & (lam >= 0)
+    edge_pos = np.full(problem.topology.n_edges, -1, dtype=np.int64)
+    mesh_edge = np.flatnonzero(g.label >= 0)
+    edge_pos[g.label[mesh_edge]] = mesh_edge
+    n_inner = len(_INNER_SLOTS)
+    pid = np.arange(r * n_inner)
+    pe = edge_pos[problem.region_edges[:, _INNER_SLOTS].ravel()]
+    ok = (pe >= 0) & in_play[pid // n_inner]
+    pid = (pid // n_inner) * _PAIRS + pid % n_inner
+    xe = np.flatnonzero(g.label == LABEL_X)
+    xr = reg[xe]
+    rbase = _graph_base(problem)["rbase"]
+    x_slot = n_inner + (g.u[xe] != rbase[xr] + 5)
+    okx = in_play[xr]
+    ids = np.concatenate([pid[ok], (xr * _PAIRS + x_slot)[okx]])
+    edges = np.concatenate([pe[ok], xe[okx]])
+    return ids, edges, lam
+
+
+def _relaxation(
+    problem: StableProblem,
+    state: np.ndarray,
+    backend: str,
+    mu: np.ndarray | None = None,
+    hint: dict | None = None,
+) -> _Relaxed:
+    g, reg, constant = _stable_graph(problem, state)
+    r = problem.n_regions
+    weight = plain_weight = g.weight
+    ids = edges = lam = None
+    mu_region = np.zeros(r)
+    if mu is not None and r:
+        ids, edges, lam = _lagrange_pairs(problem, g, reg, state)
+        m = mu[ids]
+        weight = weight.copy()
+        np.add.at(weight, edges, m)
+        # o_R = 1 - (lambda dropped): -mu * o_R is a constant plus mu on the lambda edge.
+        mu_region = np.bincount(ids // _PAIRS, weights=m, minlength=r)
+        has = lam >= 0
+        weight[lam[has]] += mu_region[has]
+        g = StripGraph(
+            n_nodes=g.n_nodes,
+            u=g.u,
+            v=g.v,
+            weight=weight,
+            label=g.label,
+            face=g.face,
+            odd=g.odd,
+            node_face=g.node_face,
+        )
+    # Multipliers inflate a few weights; the first ball should follow the plain costs,
+    # or start where the last solve of this search ended (``hint``).
+    radius = 4.0 + 0.5 * float(plain_weight.max(initial=1.0))
+    if hint is not None:
+        radius = max(radius, hint.get("radius", 0.0))
+    used, _, info = min_tjoin(g, backend=backend, radius=radius)
+    if hint is not None and np.isfinite(info.get("radius", np.inf)):
+        hint["radius"] = info["radius"]
     split = problem.base.mandatory.copy()
     labels = g.label[used]
     split[labels[labels >= 0]] = True
@@ -838,33 +926,94 @@ def _relaxation(problem: StableProblem, state: np.ndarray, backend: str):
     if r:
         zero_c = (problem.region_cost == 0) & (state == FREE)
         opened[zero_c] = split[problem.region_edges[zero_c][:, LONG1]]
-    value = float(g.weight[used].sum()) + constant
+    value = float(plain_weight[used].sum()) + constant
+    lagrangian = float(weight[used].sum()) + constant - float(mu_region.sum())
     touched = np.zeros(r, dtype=bool)
+    subgradient = np.zeros(r * _PAIRS)
+    slack = np.zeros(r)
     if r:
-        inner = np.zeros(r, dtype=bool)
-        inner_slots = [S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1]
-        inner |= split[problem.region_edges[:, inner_slots]].any(axis=1)
+        inner = split[problem.region_edges[:, _INNER_SLOTS]].any(axis=1)
         touched = (inner | x) & ~opened
-    return split, opened, x, value, touched, info
+        if ids is not None:
+            in_join = np.zeros(g.u.size)
+            in_join[used] = 1.0
+            s = in_join[edges] - opened[ids // _PAIRS]
+            subgradient[ids] = s
+            slack = np.bincount(ids // _PAIRS, weights=-mu[ids] * s, minlength=r)
+    return _Relaxed(split, opened, x, value, lagrangian, touched, subgradient, slack, info)
+
+
+def _lagrange(
+    problem: StableProblem,
+    state: np.ndarray,
+    backend: str,
+    mu: np.ndarray,
+    upper: float,
+    iterations: int,
+    on_feasible,
+    first: _Relaxed | None = None,
+    rounded=float,
+    hint: dict | None = None,
+) -> tuple[float, np.ndarray, _Relaxed]:
+    """Best Lagrangian bound of a node by projected subgradient steps (Polyak).
+
+    ``on_feasible(relaxed)`` is called with every iterate that obeys the stable
+    rules (its ``value`` is a true cost) and returns the updated upper bound.
+    ``first``, when given, is the relaxation at ``mu`` already solved;
+    ``rounded`` rounds a bound up to the next attainable cost.
+    Returns the best bound, its multipliers and its relaxation.
+    """
+    best_bound, best_mu, best = -np.inf, mu, None
+    theta = 1.0
+    for it in range(iterations):
+        if it == 0 and first is not None:
+            out = first
+        else:
+            out = _relaxation(problem, state, backend, mu, hint)
+        if not out.touched.any():
+            upper = on_feasible(out)
+        if out.bound > best_bound + 1e-9:
+            best_bound, best_mu, best = out.bound, mu, out
+        if rounded(best_bound) >= upper - 1e-9:
+            break
+        s = out.subgradient
+        s = np.where((mu <= 0) & (s < 0), 0.0, s)
+        norm = float(s @ s)
+        if norm == 0:
+            break
+        gap = upper - out.bound if np.isfinite(upper) else 0.05 * abs(out.bound) + 1.0
+        mu = np.maximum(0.0, np.round((mu + theta * gap / norm * s) * _MU_GRID) / _MU_GRID)
+        if it % 5 == 4:
+            theta *= 0.7
+    return best_bound, best_mu, best
 
 
 def solve_stable_tjoin(
     problem: StableProblem,
     *,
-    backend: str = "fusion-blossom",
+    backend: str = "auto",
     node_limit: int = 2000,
     time_limit: float = 60.0,
+    root_iterations: int = 40,
+    node_iterations: int = 1,
+    max_branch: int = 16,
 ) -> StableSolution:
-    """Exact stable solver: T-join relaxation, branching on violating regions.
+    """Exact stable solver: Lagrangian T-join bounds, branching on regions.
 
-    A region whose grid edges are split without the region being opened
-    violates the rules. With violating regions ``r1..rk`` (in order) the node is
+    The relaxation (design note) lets a region's grid carry strips without the
+    region being opened. Each branch-and-bound node strengthens it by Lagrangian
+    relaxation of the valid constraints ``y_e <= o_R`` (an inner or grid edge of
+    region R is split only if R is opened): the multipliers are weights on the
+    strip graph, so every bound is one T-join, and projected subgradient steps
+    (``root_iterations`` at the root, ``node_iterations`` from the parent's
+    multipliers elsewhere) raise it. A node whose solution still breaks the
+    rules in regions ``r1..rk`` (at most ``max_branch``, most broken first) is
     partitioned into ``k + 1`` children: ``r1`` frozen; ``r1`` opened and ``r2``
-    frozen; ...; all of them opened. The all-opened child is explored first (a
-    dive to a feasible refinement), then the open nodes best bound first; a node
-    whose relaxation is no better than the incumbent is pruned. Every node is one
-    T-join. Exact when the search ends; on a node or time limit the incumbent is
-    returned with the smallest open bound and ``optimal=False``.
+    frozen; ...; all of them opened. Nodes are explored best bound first and
+    pruned against the incumbent, which two dives (every violating region
+    opened, or every one frozen) provide up front. Exact when the search ends;
+    on a node or time limit the incumbent is returned with the smallest open
+    bound and ``optimal=False``.
     """
     import heapq
 
@@ -872,53 +1021,68 @@ def solve_stable_tjoin(
     r = problem.n_regions
     best = None
     best_value = np.inf
-    heap: list[tuple[float, int, np.ndarray]] = []
-    dive: list[np.ndarray] = [problem.state.copy()]
     nodes = 0
-    counter = 0
     limited = False
-    memo: dict[bytes, tuple] = {}
+    # Every refinement's cost is a multiple of 1 / unit (the costs are simple
+    # fractions), so a bound rounds up to the next multiple.
+    costs = np.concatenate([[1.0], problem.base.face_costs, problem.region_cost])
+    unit, exact_unit = _integer_scale(costs, float(np.abs(costs).sum()))
+    if not exact_unit:
+        unit = np.inf
 
-    def relax(state):
-        # The root state starts both dives and the search: solve it once.
-        key = state.tobytes()
-        if key in memo:
-            return memo[key]
-        out = _relaxation(problem, state, backend)
-        if not memo:
-            memo[key] = out
-        return out
+    def rounded(bound: float) -> float:
+        if not np.isfinite(unit) or not np.isfinite(bound):
+            return bound
+        return float(np.ceil(bound * unit - 1e-6) / unit)
+
+    def on_feasible(out: _Relaxed) -> float:
+        nonlocal best, best_value
+        if out.value < best_value - 1e-9:
+            best_value, best = out.value, (out.split, out.opened, out.x)
+        return best_value
 
     # Two quick dives give the first incumbents: fix every violating region open,
     # or every one frozen, until no region violates. Neither is part of the proof.
+    zero = np.zeros(r * _PAIRS)
+    hint: dict = {}  # the ball radius that sufficed last, for the next relaxation
+    root_state = _propagate(problem, problem.state)
+    root_out = None  # the root's relaxation at zero multipliers, shared with the search
     for fix in (OPEN, FROZEN):
-        state = _propagate(problem, problem.state)
+        state = root_state
         for _ in range(max(1, r)):
             if state is None or nodes >= node_limit // 4:
                 break
-            nodes += 0 if state.tobytes() in memo else 1
             try:
-                split, opened, x, value, touched, _ = relax(state)
+                if state is root_state and root_out is not None:
+                    out = root_out
+                else:
+                    nodes += 1
+                    out = _relaxation(problem, state, backend, zero, hint)
+                    if state is root_state:
+                        root_out = out
             except _Unmatchable:
                 break
-            if not touched.any():
-                if value < best_value - 1e-9:
-                    best_value, best = value, (split, opened, x)
+            if not out.touched.any():
+                on_feasible(out)
                 break
             state = state.copy()
-            state[touched] = fix
+            state[out.touched] = fix
             state = _propagate(problem, state)
+
+    counter = 0
+    # Among equal bounds the newest node first: a depth-first tie-break.
+    heap: list[tuple[float, int, np.ndarray, np.ndarray]] = [
+        (-np.inf, 0, problem.state.copy(), zero)
+    ]
     root = True
-    while dive or heap:
+    root_bound = -np.inf
+    while heap:
         if nodes >= node_limit or time.perf_counter() - start > time_limit:
             limited = True
             break
-        if dive:
-            state = dive.pop()
-        else:
-            lb, _, state = heapq.heappop(heap)
-            if lb >= best_value - 1e-9:
-                continue
+        lb, _, state, mu = heapq.heappop(heap)
+        if lb >= best_value - 1e-9:
+            continue
         state = _propagate(problem, state)
         if state is None:
             if root:
@@ -927,9 +1091,20 @@ def solve_stable_tjoin(
                     faces=problem.regions.faces.ravel(),
                 )
             continue
-        nodes += 0 if state.tobytes() in memo else 1
         try:
-            split, opened, x, value, touched, _ = relax(state)
+            bound, mu, out = _lagrange(
+                problem,
+                state,
+                backend,
+                mu,
+                best_value,
+                root_iterations if root else node_iterations,
+                on_feasible,
+                first=root_out if root and np.array_equal(state, root_state) else None,
+                rounded=rounded,
+                hint=hint,
+            )
+            nodes += 1
         except _Unmatchable:
             if root:
                 raise InfeasibleRefinementError(
@@ -937,25 +1112,44 @@ def solve_stable_tjoin(
                     edges=np.flatnonzero(problem.base.mandatory | problem.base.forbidden),
                 ) from None
             continue
+        bound = rounded(bound)
+        if root:
+            root_bound = bound
+        log.debug(
+            "stable node %d: bound %.3f (parent %.3f), incumbent %.3f, %d regions break rules, "
+            "%.2f s",
+            nodes,
+            bound,
+            lb,
+            best_value,
+            int(out.touched.sum()),
+            time.perf_counter() - start,
+        )
         root = False
-        if value >= best_value - 1e-9:
+        bound = max(bound, lb)  # the parent's bound holds for its children too
+        if bound >= best_value - 1e-9:
             continue
-        if not touched.any():
-            best_value, best = value, (split, opened, x)
-            continue
-        violating = np.flatnonzero(touched)
+        if out.touched.any():
+            score = np.bincount(
+                np.arange(r * _PAIRS) // _PAIRS, weights=np.maximum(out.subgradient, 0), minlength=r
+            )
+            candidates = np.flatnonzero(out.touched)
+            candidates = candidates[np.argsort(-score[candidates], kind="stable")]
+        else:
+            # A refinement that obeys the rules but whose multipliers keep slack.
+            candidates = np.flatnonzero(out.slack > 1e-9)
+            candidates = candidates[np.argsort(-out.slack[candidates], kind="stable")]
+            if candidates.size == 0:  # pragma: no cover - then bound == value
+                continue
         prefix = state.copy()
-        for j in violating:
+        for j in candidates[:max_branch]:
             child = prefix.copy()
             child[j] = FROZEN
             counter += 1
-            heapq.heappush(heap, (value, counter, child))
+            heapq.heappush(heap, (bound, -counter, child, mu))
             prefix[j] = OPEN
-        if best is None:
-            dive.append(prefix)
-        else:
-            counter += 1
-            heapq.heappush(heap, (value, counter, prefix))
+        counter += 1
+        heapq.heappush(heap, (bound, -counter, prefix, mu))
     if best is None:
         if limited:
             raise SolverError(
@@ -963,8 +1157,8 @@ def solve_stable_tjoin(
                 f"{time_limit} s"
             )
         raise InfeasibleRefinementError("no stable refinement satisfies the constraints")
-    open_bounds = [lb for lb, _, _ in heap] + ([] if not dive else [-np.inf])
-    bound = min([best_value] + open_bounds) if limited else best_value
+    open_bounds = [lb for lb, _, _, _ in heap if lb < best_value]
+    bound = min([best_value, *open_bounds]) if limited else best_value
     split, opened, x = best
     log.debug("stable tjoin: %d nodes, %d regions, %s", nodes, r, "limited" if limited else "exact")
     return _make(
@@ -977,7 +1171,7 @@ def solve_stable_tjoin(
         optimal=not limited,
         bound=bound,
         nodes=nodes,
-        info={"regions": r},
+        info={"regions": r, "root_bound": float(root_bound)},
     )
 
 

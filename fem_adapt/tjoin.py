@@ -35,13 +35,19 @@ __all__ = ["solve_tjoin", "min_tjoin", "BACKENDS"]
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("fusion-blossom", "pymatching")
+BACKENDS = ("auto", "fusion-blossom", "pymatching")
+
+# ``backend="auto"``: fusion-blossom's solve time grows with the integer weights
+# (measured: 0.05 s at scale 1, 0.3 s at scale 64 on one 27k-node stable
+# relaxation), PyMatching's does not (0.08 s for both); fractional costs, such as
+# Lagrangian multipliers, go to PyMatching.
+_AUTO_SCALE = 4
 
 # fusion-blossom stores weights as 32-bit integers; keep every sum well inside.
 _WEIGHT_BUDGET = 2**29
 
 # ``reduce="auto"`` contracts the graph when this share of its nodes has degree <= 2.
-_REDUCE_FRACTION = 0.2
+_REDUCE_FRACTION = 0.5
 
 
 def _integer_scale(weights: np.ndarray, total: float) -> tuple[int, bool]:
@@ -342,10 +348,18 @@ def _match_pymatching(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np
     return used, float(weights[used].sum() / q)
 
 
+def _has_pymatching() -> bool:
+    try:
+        import pymatching  # noqa: F401
+    except ImportError:  # pragma: no cover - depends on the environment
+        return False
+    return True
+
+
 def min_tjoin(
     g: StripGraph,
     *,
-    backend: str = "fusion-blossom",
+    backend: str = "auto",
     localize: bool = True,
     radius: float | None = None,
     reduce: bool | str = "auto",
@@ -374,6 +388,9 @@ def min_tjoin(
         info.update(rounds=0, subgraph_nodes=0, odd_nodes=0, scale=1, exact_costs=True)
         return np.empty(0, dtype=np.int64), 0.0, info
     q, exact = _integer_scale(g.weight, float(g.weight.sum()))
+    if backend == "auto":
+        backend = "pymatching" if q > _AUTO_SCALE and _has_pymatching() else "fusion-blossom"
+        info["backend"] = backend
     match = _match_fusion if backend == "fusion-blossom" else _match_pymatching
     max_weight = float(g.weight.max(initial=1.0))
     if reduce == "auto":
@@ -438,6 +455,7 @@ def min_tjoin(
         r *= 2.0
     info.update(
         rounds=rounds,
+        radius=float(r) if localize else np.inf,
         subgraph_nodes=int(sub.n),
         odd_nodes=int(odd.size),
         scale=q,
@@ -457,7 +475,7 @@ class _Unmatchable(Exception):
 def solve_tjoin(
     problem: RefinementProblem,
     *,
-    backend: str = "fusion-blossom",
+    backend: str = "auto",
     localize: bool = True,
     radius: float | None = None,
     reduce: bool | str = "auto",
@@ -468,8 +486,9 @@ def solve_tjoin(
     ----------
     problem : RefinementProblem
         Its costs must be per face (:attr:`RefinementProblem.per_face`).
-    backend : {"fusion-blossom", "pymatching"}
-        The matching library.
+    backend : {"auto", "fusion-blossom", "pymatching"}
+        The matching library; ``"auto"`` (default) takes fusion-blossom for
+        integer-like costs and PyMatching when costs need a fine integer scale.
     localize : bool
         Solve on balls around T with the exactness certificate of the module
         docstring (default); False solves on the whole graph.
@@ -478,7 +497,7 @@ def solve_tjoin(
         the certificate holds.
     reduce : bool or "auto"
         Contract runs of degree-2 nodes and prune dangling ones first (exact, see
-        :func:`_reduce`); ``"auto"`` (default) does so when at least a fifth of
+        :func:`_reduce`); ``"auto"`` (default) does so when at least half of
         the nodes could go; False matches on the strip graph as built.
 
     Returns

@@ -31,10 +31,10 @@ def corner_cross_products(p: np.ndarray, t: np.ndarray) -> np.ndarray:
     and since the determinant is affine in each reference coordinate, all four
     positive means the map is orientation preserving on the whole cell.
     """
-    x = p[:, t]  # (2, 4, M)
-    nxt = np.roll(x, -1, axis=1) - x
-    prv = np.roll(x, 1, axis=1) - x
-    return nxt[0] * prv[1] - nxt[1] * prv[0]
+    x, y = p[0][t], p[1][t]  # (4, M) each
+    ex, ey = x[[1, 2, 3, 0]] - x, y[[1, 2, 3, 0]] - y  # edge k -> k + 1
+    # At corner k: cross(edge k - 1, edge k).
+    return ex[[3, 0, 1, 2]] * ey - ex * ey[[3, 0, 1, 2]]
 
 
 def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False) -> None:

@@ -124,10 +124,14 @@ def _scalar_dofs(basis_or_none, mesh, elem) -> np.ndarray:
     return dofs
 
 
+def _bilinear_weights(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
+    return ((1 - a) * (1 - b), a * (1 - b), a * b, (1 - a) * b)
+
+
 def _bilinear_map(corners: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bilinear map of quads ``corners`` (2, 4, N) at ``xi`` (2, N): point and Jacobian."""
     a, b = xi
-    w = ((1 - a) * (1 - b), a * (1 - b), a * b, (1 - a) * b)
+    w = _bilinear_weights(a, b)
     da = (-(1 - b), 1 - b, b, -b)
     db = (-(1 - a), -a, a, 1 - a)
     x = sum(corners[:, j] * w[j] for j in range(4))
@@ -147,16 +151,22 @@ def _pull_back(corners: np.ndarray, target: np.ndarray, xi: np.ndarray) -> np.nd
     The start is the template location, exact for affine cells and within
     round-off of the answer otherwise, so a few steps converge quadratically.
     """
-    scale = float(np.abs(corners).max(initial=1.0))
+    scale = float(np.abs(target).max(initial=1.0))
     xi = xi.copy()
+    # Most points sit exactly where the template puts them: iterate on the rest only.
+    a, b = xi
+    x = sum(corners[:, j] * wj for j, wj in enumerate(_bilinear_weights(a, b)))
+    active = np.flatnonzero(np.abs(target - x).max(axis=0) > 1e-15 * scale)
     for _ in range(8):
-        x, jac = _bilinear_map(corners, xi)
-        r = target - x
-        if np.abs(r).max(initial=0.0) <= 1e-15 * scale:
+        if active.size == 0:
             break
+        x, jac = _bilinear_map(corners[:, :, active], xi[:, active])
+        r = target[:, active] - x
+        moving = np.abs(r).max(axis=0) > 1e-15 * scale
+        active, r, jac = active[moving], r[:, moving], jac[:, :, moving]
         det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
-        xi[0] += (jac[1, 1] * r[0] - jac[0, 1] * r[1]) / det
-        xi[1] += (jac[0, 0] * r[1] - jac[1, 0] * r[0]) / det
+        xi[0, active] += (jac[1, 1] * r[0] - jac[0, 1] * r[1]) / det
+        xi[1, active] += (jac[0, 0] * r[1] - jac[1, 0] * r[0]) / det
     return xi
 
 
@@ -250,7 +260,7 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     local_dof, child = np.divmod(owner, m_new)
     # The DOF's reference location in its child, then in the parent.
     a, b = scalar.doflocs[local_dof].T  # (2, N_new)
-    w = ((1 - a) * (1 - b), a * (1 - b), a * b, (1 - a) * b)
+    w = _bilinear_weights(a, b)
     # Template coordinates give the parent reference point directly; Newton on the
     # parent's bilinear map then moves it to the DOF's actual position, which
     # differs when vertices were placed through a non-affine original cell.

@@ -90,6 +90,38 @@ def test_stable_tjoin_equals_milp_over_rounds(kind, size, rounds, seed):
         mesh, history, regions = out.mesh, out.history, out.regions
 
 
+def _circle_front_problem(n: int, c: float, rounds: int):
+    """Round ``rounds`` of edges crossing a fixed circle: a dense front of y-regions."""
+    mesh, history, regions = grid(n, n), None, None
+    for k in range(rounds):
+        topo = quad_topology(mesh.p, mesh.t)
+        inside = np.hypot(topo.p[0] - 0.37, topo.p[1] - 0.41) < 0.2
+        split = inside[topo.edges[0]] != inside[topo.edges[1]]
+        problem = formulate_stable(topo, split, c=c, history=history, regions=regions)
+        if k == rounds - 1:
+            return problem
+        out = apply_stable(mesh, solve_stable_tjoin(problem), history=history)
+        mesh, history, regions = out.mesh, out.history, out.regions
+
+
+@pytest.mark.parametrize("c", [1.0, 2.0])
+def test_lagrangian_bound_closes_the_gap_of_a_dense_front(c):
+    """The plain relaxation breaks the rules and bounds low; the multipliers fix both."""
+    from fem_adapt.stable import _PAIRS, _propagate, _relaxation
+
+    problem = _circle_front_problem(12, c, 3)
+    state = _propagate(problem, problem.state)
+    plain = _relaxation(problem, state, "auto", np.zeros(problem.n_regions * _PAIRS))
+    fast = solve_stable_tjoin(problem)
+    ref = solve_stable_milp(problem, time_limit=60)
+    assert plain.touched.any()  # the instance needs more than the plain relaxation
+    assert ref.optimal and fast.optimal
+    assert fast.objective == pytest.approx(ref.objective)
+    assert plain.bound < fast.objective - 1
+    assert plain.bound < fast.info["root_bound"] <= fast.objective + 1e-9
+    assert fast.objective - fast.info["root_bound"] < 0.5 * (fast.objective - plain.bound)
+
+
 def _airfoil_select(mesh, topo):
     mid = topo.p[:, topo.edges].mean(axis=1)
     return topo.boundary & (np.hypot(mid[0], mid[1]) < 0.05)
