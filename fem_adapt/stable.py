@@ -824,7 +824,7 @@ _INNER_SLOTS = [S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1]
 #: Lagrangian pairs per region: its six inner slots and its grid's two X edges.
 _PAIRS = len(_INNER_SLOTS) + 2
 #: Multipliers live on this grid so that every weight scales exactly to integers.
-_MU_GRID = 64.0
+_MU_GRID = 4.0
 
 
 @dataclass(frozen=True, eq=False)
