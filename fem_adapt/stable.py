@@ -909,8 +909,11 @@ def _relaxation(
     radius = 4.0 + 0.5 * float(plain_weight.max(initial=1.0))
     if hint is not None:
         radius = max(radius, hint.get("radius", 0.0))
-    used, _, info = min_tjoin(g, backend=backend, radius=radius)
-    if hint is not None and np.isfinite(info.get("radius", np.inf)):
+    localize = bool(np.isfinite(radius))
+    used, _, info = min_tjoin(
+        g, backend=backend, radius=radius if localize else None, localize=localize
+    )
+    if hint is not None and "radius" in info:
         hint["radius"] = info["radius"]
     split = problem.base.mandatory.copy()
     labels = g.label[used]
@@ -997,6 +1000,7 @@ def solve_stable_tjoin(
     root_iterations: int = 40,
     node_iterations: int = 1,
     max_branch: int = 16,
+    skip_frozen_dive: bool = True,
 ) -> StableSolution:
     """Exact stable solver: Lagrangian T-join bounds, branching on regions.
 
@@ -1048,6 +1052,8 @@ def solve_stable_tjoin(
     root_state = _propagate(problem, problem.state)
     root_out = None  # the root's relaxation at zero multipliers, shared with the search
     for fix in (OPEN, FROZEN):
+        if best is not None and skip_frozen_dive:
+            break
         state = root_state
         for _ in range(max(1, r)):
             if state is None or nodes >= node_limit // 4:
