@@ -18,8 +18,8 @@ Every round appends one row to ``history.csv`` / ``history.json`` (columns in
 (temporary file, then :func:`os.replace`). ``adapt(..., out=DIR, resume=True)``
 continues from the last complete round with identical results.
 
-XDMF is not written: meshio needs h5py for it, which the project does not
-depend on; VTU holds the same data.
+``mesh_format="xdmf"`` writes ``round_XXX.xdmf`` instead, with the arrays
+inline as XML (one self-contained file, no h5py needed).
 """
 
 from __future__ import annotations
@@ -67,6 +67,9 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: Formats of the per-round mesh files.
+MESH_FORMATS: tuple[str, ...] = ("vtu", "xdmf")
 
 COLUMNS: tuple[str, ...] = (
     "round",
@@ -364,6 +367,7 @@ def adapt(
     out: str | os.PathLike | None = None,
     resume: bool = False,
     write_meshes: bool = True,
+    mesh_format: str = "vtu",
     validate: bool = True,
     progress: bool | None = None,
 ) -> AdaptResult:
@@ -414,7 +418,9 @@ def adapt(
         Continue from the last complete round saved in ``out`` (same problem and
         options; stopping rules may change). Without it, old outputs are replaced.
     write_meshes : bool
-        Write ``round_XXX.vtu`` files.
+        Write ``round_XXX.vtu`` (or ``.xdmf``) files.
+    mesh_format : {"vtu", "xdmf"}
+        Format of the round meshes; XDMF keeps its arrays inline (XML).
     validate : bool
         Validate every refined mesh (:func:`fem_adapt.validate.validate_refinement`).
     progress : bool, optional
@@ -431,6 +437,15 @@ def adapt(
     """
     if rounds < 1:
         raise InvalidProblemError(f"rounds must be >= 1, got {rounds}")
+    if mesh_format not in MESH_FORMATS:
+        raise InvalidProblemError(f"mesh_format must be one of {MESH_FORMATS}, got {mesh_format!r}")
+    if mesh_format == "xdmf" and write_meshes and out is not None:
+        try:
+            import h5py  # noqa: F401  (meshio's XDMF writer needs it)
+        except ImportError:  # pragma: no cover - depends on the environment
+            raise InvalidProblemError(
+                "mesh_format='xdmf' needs h5py: pip install 'fem-adapt[xdmf]'"
+            ) from None
     options = AdaptOptions(
         estimator=estimator if isinstance(estimator, str) else _name(estimator),
         marking="all" if uniform else marking,
@@ -488,7 +503,7 @@ def adapt(
                 rows,
                 options,
                 stop,
-                write_meshes,
+                mesh_format if write_meshes else None,
                 exact=getattr(problem, "exact", None),
             )
             _report(bar, row)
@@ -833,6 +848,7 @@ def _prepare_out(out, resume: bool) -> Path | None:
         # A fresh run must not leave rounds of an older, longer run behind.
         for old in [
             *outdir.glob("round_[0-9][0-9][0-9]*.vtu"),
+            *outdir.glob("round_[0-9][0-9][0-9]*.xdmf"),
             *(outdir / "state").glob("round_*.npz"),
         ]:
             old.unlink(missing_ok=True)
@@ -891,7 +907,7 @@ def _record(
     rows: list[dict],
     options: AdaptOptions,
     stop: str | None,
-    write_meshes: bool,
+    mesh_format: str | None,
     exact=None,
 ) -> None:
     """Write the round's mesh, state and history; the state file marks the round complete."""
@@ -900,9 +916,9 @@ def _record(
     row = rows[-1]
     start = time.perf_counter()
     try:
-        if write_meshes:
+        if mesh_format is not None:
             _write_round_mesh(
-                outdir / f"round_{k:03d}.vtu", state, solution, indicators, marked, exact
+                outdir / f"round_{k:03d}.{mesh_format}", state, solution, indicators, marked, exact
             )
         row["t_write"] = time.perf_counter() - start
         _write_state(
@@ -927,6 +943,13 @@ def _vertex_values(basis, u: np.ndarray) -> np.ndarray:
         return np.asarray(u)[nodal[0]]
     vals = np.asarray(u)[nodal].T
     return np.column_stack([vals, np.zeros(vals.shape[0])])
+
+
+def _xdmf_safe(a: np.ndarray) -> np.ndarray:
+    # meshio's XDMF writer knows no 8- or 16-bit integers.
+    if a.dtype.kind in "iub" and a.dtype.itemsize < 4:
+        return a.astype(np.int32)
+    return a
 
 
 def _write_round_mesh(path: Path, state: _State, solution, indicators, marked, exact) -> None:
@@ -962,10 +985,16 @@ def _write_round_mesh(path: Path, state: _State, solution, indicators, marked, e
         points,
         [("quad", mesh.t.T.astype(np.int64))],
         point_data=point_data,
-        cell_data={k: [np.asarray(v)] for k, v in cell_data.items()},
+        cell_data={k: [_xdmf_safe(np.asarray(v))] for k, v in cell_data.items()},
     )
     # meshio picks the format from the file name; the temporary name hides it.
-    _atomic_write_path(path, lambda name: meshio.write(name, mio, file_format="vtu"))
+    if path.suffix == ".xdmf":
+        # Inline XML data: one self-contained file that needs no h5py.
+        _atomic_write_path(
+            path, lambda name: meshio.write(name, mio, file_format="xdmf", data_format="XML")
+        )
+    else:
+        _atomic_write_path(path, lambda name: meshio.write(name, mio, file_format="vtu"))
 
 
 def _named_sets(prefix: str, named: Mapping | None) -> dict[str, np.ndarray]:

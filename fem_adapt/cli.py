@@ -306,6 +306,12 @@ def _add_run(sub, common) -> None:
         "--resume", action="store_true", help="continue from the last complete round in DIR"
     )
     run.add_argument("--no-meshes", action="store_true", help="do not write round_XXX.vtu")
+    run.add_argument(
+        "--mesh-format",
+        choices=("vtu", "xdmf"),
+        default="vtu",
+        help="format of the round meshes (xdmf: arrays inline as XML); default vtu",
+    )
     run.set_defaults(func=_cmd_run)
 
 
@@ -665,6 +671,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         out=out,
         resume=args.resume,
         write_meshes=not args.no_meshes,
+        mesh_format=args.mesh_format,
         progress=None if not args.quiet else False,
     )
     mode = "uniform" if args.uniform else ("adaptive, stable" if args.stable else "adaptive")

@@ -26,6 +26,7 @@ from fem_adapt.adapt import (
     square_faces,
 )
 from fem_adapt.cli import main
+from fem_adapt.errors import InvalidProblemError
 from fem_adapt.estimate import Indicators, edge_flux
 from fem_adapt.mark import edges_above
 from fem_adapt.meshes import grid
@@ -93,6 +94,24 @@ def test_transferred_field_is_written_next_to_the_new_solution(case, tmp_path):
     u, prev = m.point_data["u"], m.point_data["u_transferred"]
     assert np.abs(u - prev).max() < 0.1 * np.abs(u).max()
     assert np.abs(u - prev).max() > 0
+
+
+def test_round_meshes_as_xdmf_match_the_vtu_ones(case, tmp_path):
+    """XDMF (inline XML, no h5py) holds the same mesh and fields as VTU."""
+    adapt(case.problem, case.mesh, rounds=2, out=tmp_path / "v")
+    adapt(case.problem, case.mesh, rounds=2, out=tmp_path / "x", mesh_format="xdmf")
+    assert not list((tmp_path / "x").glob("round_*.vtu"))
+    for k in range(2):
+        v = meshio.read(tmp_path / "v" / f"round_{k:03d}.vtu")
+        x = meshio.read(tmp_path / "x" / f"round_{k:03d}.xdmf")
+        np.testing.assert_array_equal(x.points, v.points)
+        np.testing.assert_array_equal(x.cells_dict["quad"], v.cells_dict["quad"])
+        for name in v.point_data:
+            np.testing.assert_allclose(x.point_data[name], v.point_data[name])
+        for name in v.cell_data:
+            np.testing.assert_allclose(x.cell_data[name][0], v.cell_data[name][0])
+    with pytest.raises(InvalidProblemError, match="mesh_format"):
+        adapt(case.problem, case.mesh, rounds=1, mesh_format="h5")
 
 
 def test_no_outputs_without_out(case):
@@ -421,6 +440,16 @@ def test_cli_run_stable(tmp_path, capsys):
     assert main(["run", "lshape", "--out", str(tmp_path), "--rounds", "3", "--stable"]) == 0
     assert "stable" in capsys.readouterr().out
     assert json.loads((tmp_path / "history.json").read_text())["options"]["refine"] == "stable"
+
+
+def test_cli_run_xdmf(tmp_path, capsys):
+    args = ["run", "lshape", "--out", str(tmp_path), "--rounds", "2", "--quiet"]
+    assert main([*args, "--mesh-format", "xdmf"]) == 0
+    rows = list(csv.DictReader((tmp_path / "history.csv").open()))
+    for k in range(2):
+        mesh = meshio.read(tmp_path / f"round_{k:03d}.xdmf")
+        assert len(mesh.points) == int(rows[k]["dofs"])
+    assert not list(tmp_path.glob("round_*.vtu"))
 
 
 def test_resume_with_fewer_rounds_is_an_error(case, tmp_path):
