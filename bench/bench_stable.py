@@ -62,6 +62,7 @@ def run(name, n, select, rounds, c, milp_limit, rows):
             "regions": problem.n_regions,
             "opened": int(sol.opened.sum()),
             "nodes": sol.nodes,
+            "root_bound": sol.info.get("root_bound", float("nan")),
             "optimal": sol.optimal,
             "gap": sol.gap,
             "stable_s": t3 - t0,
@@ -99,12 +100,14 @@ def main(argv=None) -> int:
     for n in sizes:
         run(f"grid {n}x{n} segment", n, boundary_segment, 4, 1.0, args.milp_limit, rows)
     run("grid 100x100 circle rim", 100, circle_rim, 3, 1.0, args.milp_limit, rows)
+    if not args.quick:
+        run("grid 316x316 circle rim", 316, circle_rim, 3, 1.0, args.milp_limit, rows)
     header = (
-        "| case | round | quads | y-regions | opened | B&B nodes | optimal (gap) | "
+        "| case | round | quads | y-regions | opened | B&B nodes | root bound | optimal (gap) | "
         "stable round s | of which solve s | simple round s | stable/simple | "
         "objective (tjoin / milp) | milp s | faces out | y |"
     )
-    lines = [header, "|" + "---|" * 15]
+    lines = [header, "|" + "---|" * 16]
     for r in rows:
         milp_s = (
             "-"
@@ -114,7 +117,8 @@ def main(argv=None) -> int:
         milp_obj = "-" if r["milp_obj"] is None else f"{r['milp_obj']:.0f}"
         lines.append(
             f"| {r['case']} | {r['round']} | {r['quads']} | {r['regions']} | {r['opened']} | "
-            f"{r['nodes']} | {'yes' if r['optimal'] else 'no'} ({100 * r['gap']:.2f}%) | "
+            f"{r['nodes']} | {r['root_bound']:.0f} | "
+            f"{'yes' if r['optimal'] else 'no'} ({100 * r['gap']:.2f}%) | "
             f"{r['stable_s']:.3f} | {r['solve_s']:.3f} | {r['simple_s']:.3f} | "
             f"{r['ratio']:.2f} | {r['objective']:.0f} / {milp_obj} | {milp_s} | "
             f"{r['faces_out']} | {r['y']} |"

@@ -308,11 +308,32 @@ def _build_tables(scheme: str) -> list[_Table | None]:
 
 _TABLES: dict[str, list[_Table | None]] = {s: _build_tables(s) for s in _PIECES}
 
+
 # ---------------------------------------------------------------------------
 # History
 # ---------------------------------------------------------------------------
 
 _UNIT_CORNERS = np.array([[0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
+
+
+def _child_reference(tables: list[_Table | None]):
+    """All children's corners in their parent's reference square, by pattern.
+
+    Returns ``(ref (2, 4, K), code (K,) int8, offset (16,))``: the children of
+    pattern ``k`` are rows ``offset[k] .. offset[k] + n_children - 1``.
+    """
+    refs, codes, offset, start = [], [], np.zeros(len(tables), dtype=np.int64), 0
+    for k, tab in enumerate(tables):
+        offset[k] = start
+        if tab is None:
+            continue
+        refs.append(np.einsum("cqj,dj->dqc", tab.child_weights, _UNIT_CORNERS))
+        codes.append(np.full(tab.n_children, tab.code, dtype=np.int8))
+        start += tab.n_children
+    return np.concatenate(refs, axis=2), np.concatenate(codes), offset
+
+
+_CHILD_REF = {s: _child_reference(tables) for s, tables in _TABLES.items()}
 
 
 def _bilinear(corners: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -633,8 +654,13 @@ def apply_refinement(
     param_out = np.empty((2, 4, n_out))
     # Children share their parent's origin quad.
     corners_out = np.repeat(src.all_corners(), n_children, axis=2)
-    template_out = np.empty(n_out, dtype=np.int8)
-    local_out = np.empty((2, 4, n_out))
+    parent = np.repeat(np.arange(n_faces, dtype=np.int64), n_children)
+    # Template and reference corners of every child, gathered from one table of
+    # all (pattern, child) pairs rather than written group by group.
+    child_ref_all, code_all, child_offset = _CHILD_REF[scheme]
+    child_row = child_offset[pattern][parent] + (np.arange(n_out) - child_start[parent])
+    template_out = code_all[child_row]
+    local_out = child_ref_all[:, :, child_row]
     has_boundaries = bool(getattr(mesh, "boundaries", None))
     inner_lo: list[np.ndarray] = []
     inner_hi: list[np.ndarray] = []
@@ -653,10 +679,7 @@ def apply_refinement(
         for sl in _chunks(len(group)):
             faces = group[sl]
             pos = child_start[faces][:, None] + np.arange(nc)  # (F, nc), increasing
-            template_out[pos] = tab.code
             pp = None if src.identity else src.param(faces)  # (2, 4, F)
-            # Reference coordinates before composition: the child in its parent.
-            local_out[:, :, pos] = child_ref[:, :, None, :]
             if code == 0:
                 # Unsplit faces are copied: skip the index tables and the composition.
                 t_out[:, pos[:, 0]] = t[:, faces]
@@ -694,7 +717,6 @@ def apply_refinement(
                 inner_lo.append(np.minimum(pairs[0], pairs[1]).ravel())
                 inner_hi.append(np.maximum(pairs[0], pairs[1]).ravel())
 
-    parent = np.repeat(np.arange(n_faces, dtype=np.int64), n_children)
     is_y = is_y_tab[pattern]
     y_of_face = np.where(is_y, np.cumsum(is_y) - 1, -1)
     y_region = np.repeat(y_of_face, n_children)
