@@ -34,18 +34,27 @@ sys.path.insert(0, str(HERE.parent))
 from cases.lshape import make_case  # noqa: E402
 from fem_adapt import apply_refinement, formulate, solve  # noqa: E402
 from fem_adapt.adapt import adapt, square_faces  # noqa: E402
+from fem_adapt.transfer import transfer_plan  # noqa: E402
 
 STAGES = ("t_solve", "t_estimate", "t_mark", "t_refine", "t_validate", "t_transfer")
 
 
 class TimedSimple:
-    """The default refinement step, timing formulate / solve / apply per round."""
+    """The default refinement step, timing formulate / solve / apply per round.
 
-    def __init__(self, c: float = 1.0):
+    Rounds with ``keep_min`` to ``keep_max`` elements keep their input (mesh,
+    split, history) for :func:`replay_table`.
+    """
+
+    def __init__(self, c: float = 1.0, keep_min: int = 10_000, keep_max: int = 0):
         self.c = c
         self.parts: dict[int, dict[str, float]] = {}
+        self.inputs: dict[int, tuple] = {}
+        self.keep = (keep_min, keep_max)
 
     def __call__(self, mesh, split, history, round):  # noqa: A002
+        if self.keep[0] <= mesh.t.shape[1] <= self.keep[1]:
+            self.inputs[round] = (mesh, split, history)
         t0 = time.perf_counter()
         problem = formulate(mesh, split, c=self.c, no_y=~square_faces(history, mesh.t.shape[1]))
         t1 = time.perf_counter()
@@ -120,6 +129,48 @@ def rounds_table(result, parts, min_elements: int) -> list[str]:
     return lines
 
 
+def replay_table(inputs: dict[int, tuple], c: float = 1.0, repeats: int = 3) -> list[str]:
+    """Each kept round again: FE solve, then refinement + transfer, ``repeats`` times.
+
+    The two are interleaved and the minimum of each is kept, so that the noise of
+    a shared machine (which moves single timings by a factor of up to two) hits
+    both sides alike.
+    """
+    case = make_case("Q1")
+    head = (
+        "| round | elements | refined to | solve s (min of runs) | refine + transfer s"
+        " (min) | formulate / refinement solve / apply / transfer s | ratio |"
+        " refine + transfer us/new elem |"
+    )
+    lines = [head, "|" + "---|" * 8]
+    for k, (mesh, split, history) in sorted(inputs.items()):
+        solves, totals, parts = [], [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fe = case.problem.solve(mesh)
+            t1 = time.perf_counter()
+            problem = formulate(mesh, split, c=c, no_y=~square_faces(history, mesh.t.shape[1]))
+            t2 = time.perf_counter()
+            solution = solve(problem)
+            t3 = time.perf_counter()
+            refined = apply_refinement(mesh, solution, history=history)
+            t4 = time.perf_counter()
+            transfer_plan(refined, fe.basis).apply(fe.u)
+            t5 = time.perf_counter()
+            solves.append(t1 - t0)
+            totals.append(t5 - t1)
+            parts.append((t2 - t1, t3 - t2, t4 - t3, t5 - t4))
+        best = parts[int(np.argmin(totals))]
+        new = refined.mesh.t.shape[1]
+        lines.append(
+            f"| {k} | {mesh.t.shape[1]} | {new} | {min(solves):.3f} | {min(totals):.3f} | "
+            + " / ".join(f"{x:.3f}" for x in best)
+            + f" | {100 * min(totals) / min(solves):.0f}% | {1e6 * min(totals) / new:.2f} |"
+        )
+        print(lines[-1], flush=True)
+    return lines
+
+
 def dofs_for(result, norm: float, target: float = 0.01) -> tuple[int | None, float | None]:
     dofs = result.column("dofs")
     rel = result.column("error") / norm
@@ -177,6 +228,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="up to 1e5 elements")
     parser.add_argument("--max-elements", type=float, default=2e6)
     parser.add_argument("--stable-max", type=float, default=2.5e5, help="stable runs up to this")
+    parser.add_argument(
+        "--replay-max", type=float, default=1.1e6, help="replay rounds up to this many elements"
+    )
     parser.add_argument("--out", default=str(HERE / "RESULTS_loop.md"))
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -196,8 +250,9 @@ def main() -> None:
         " (`validate_refinement`) is reported apart.",
         "",
     ]
+    simple = TimedSimple(keep_max=int(args.replay_max))
     for name, refiner, cap in (
-        ("simple refinement (y-configurations in parametric squares)", TimedSimple(), max_el),
+        ("simple refinement (y-configurations in parametric squares)", simple, max_el),
         ("stable refinement (paper Problem 13)", TimedStable(), stable_max),
     ):
         print(f"== {name}, up to {cap} elements", flush=True)
@@ -207,6 +262,18 @@ def main() -> None:
         table = rounds_table(result, refiner.parts, 10_000)
         print("\n".join(table), flush=True)
         out += [f"## Rounds: {name}", "", *table, "", f"Total wall time {total:.0f} s.", ""]
+    print("== replay: solve vs refinement + transfer, min of 3 interleaved runs", flush=True)
+    out += [
+        "## Side by side: solve vs refinement + transfer (simple), min of 3 interleaved runs",
+        "",
+        "Each kept round of the simple run again, on the same mesh and S: the FE solve"
+        " (assembly + SuperLU), then formulate + refinement solve + apply + transfer,"
+        " three times in turn; the minimum of each side is kept (single timings on this"
+        " shared machine vary by up to 2x).",
+        "",
+        *replay_table(simple.inputs),
+        "",
+    ]
     print("== DOFs for 1% energy error", flush=True)
     out += ["## DOFs to reach 1% energy error (L-shape, Q1)", "", *one_percent(), ""]
     Path(args.out).write_text("\n".join(out) + "\n", encoding="utf-8")

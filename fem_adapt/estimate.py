@@ -144,7 +144,9 @@ def _scalar_name(elem) -> str:
     )
 
 
-def reference_basis(name: str, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def reference_basis(
+    name: str, x: np.ndarray, *, values_only: bool = False
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Q1 or Q2 reference basis on ``[0, 1]^2`` with derivatives up to order two.
 
     Parameters
@@ -152,6 +154,8 @@ def reference_basis(name: str, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     name : {"Q1", "Q2"}
     x : (2, q) float array
         Reference points.
+    values_only : bool
+        Return ``phi`` only (the derivatives are None).
 
     Returns
     -------
@@ -162,9 +166,16 @@ def reference_basis(name: str, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     """
     polys, table = _TENSOR[name]
     a, b = np.asarray(x[0], dtype=np.float64), np.asarray(x[1], dtype=np.float64)
+    n, q = len(table), a.shape[0]
+    if values_only:
+        va = [p[0](a) for p in polys]
+        vb = [p[0](b) for p in polys]
+        phi = np.empty((n, q))
+        for k, (i, j) in enumerate(table):
+            np.multiply(va[i], vb[j], out=phi[k])
+        return phi, None, None
     pa = [[f(a) for f in p] for p in polys]  # [poly][derivative] -> (q,)
     pb = [[f(b) for f in p] for p in polys]
-    n, q = len(table), a.shape[0]
     phi = np.empty((n, q))
     dphi = np.empty((2, n, q))
     ddphi = np.empty((2, 2, n, q))

@@ -254,10 +254,17 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     n_new = int(new_dofs.max()) + 1
 
     # One owner cell per new DOF: any cell holding it gives the same value up to
-    # round-off (the old field is continuous), so keep the last writer.
+    # round-off (the old field is continuous), so keep the last writer. The points
+    # are then visited in cell order (a bucket pass, no sort), so that the gathers
+    # from per-cell arrays below stream instead of jumping around.
+    flat = new_dofs.T.ravel()  # cell-major
     owner = np.empty(n_new, dtype=np.int64)
-    owner[new_dofs.ravel()] = np.arange(new_dofs.size)
-    local_dof, child = np.divmod(owner, m_new)
+    owner[flat] = np.arange(flat.size)
+    is_owner = np.zeros(flat.size, dtype=bool)
+    is_owner[owner] = True
+    position = np.flatnonzero(is_owner)
+    dof_of_point = flat[position]
+    child, local_dof = np.divmod(position, new_dofs.shape[0])
     # The DOF's reference location in its child, then in the parent.
     a, b = scalar.doflocs[local_dof].T  # (2, N_new)
     w = _bilinear_weights(a, b)
@@ -267,7 +274,9 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     xp = sum(local[:, j, child] * w[j] for j in range(4))  # (2, N_new)
     target = sum(mesh_new.p[:, mesh_new.t[j, child]] * w[j] for j in range(4))
     cell = parent[child]
-    xp = _pull_back(mesh_old.p[:, mesh_old.t[:, cell]], target, xp)
+    # Corners per old cell first, then per point: ``cell`` is sorted, so this streams.
+    corners_old = mesh_old.p[:, mesh_old.t]  # (2, 4, M)
+    xp = _pull_back(corners_old[:, :, cell], target, xp)
     if candidates is not None:
         candidates = np.asarray(candidates, dtype=np.int64)
         if candidates.ndim != 2 or candidates.shape[0] != mesh_old.t.shape[1]:
@@ -275,8 +284,12 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
                 f"candidates must have shape ({mesh_old.t.shape[1]}, K), got {candidates.shape}"
             )
         _relocate(mesh_old, cell, xp, target, candidates)
-    phi, _, _ = reference_basis(name, xp)  # (n_local_old, N_new)
+    phi, _, _ = reference_basis(name, xp, values_only=True)  # (n_local_old, N_new)
     cols = old_dofs[:, cell]  # (n_local_old, N_new)
+    # Back from cell order to DOF order for the rows.
+    point_of_dof = np.empty(n_new, dtype=np.int64)
+    point_of_dof[dof_of_point] = np.arange(n_new)
+    phi, cols = phi[:, point_of_dof], cols[:, point_of_dof]
     # Lagrange functions vanish at most nested points; drop round-off zeros. Row j
     # holds the kept entries of column j of phi: build the CSR arrays directly
     # (a COO matrix would sort all entries).
