@@ -957,17 +957,20 @@ def _lagrange(
     first: _Relaxed | None = None,
     rounded=float,
     hint: dict | None = None,
+    patience: int = 8,
 ) -> tuple[float, np.ndarray, _Relaxed]:
     """Best Lagrangian bound of a node by projected subgradient steps (Polyak).
 
     ``on_feasible(relaxed)`` is called with every iterate that obeys the stable
     rules (its ``value`` is a true cost) and returns the updated upper bound.
     ``first``, when given, is the relaxation at ``mu`` already solved;
-    ``rounded`` rounds a bound up to the next attainable cost.
+    ``rounded`` rounds a bound up to the next attainable cost; the steps stop
+    after ``patience`` iterations without a rise of the rounded bound.
     Returns the best bound, its multipliers and its relaxation.
     """
     best_bound, best_mu, best = -np.inf, mu, None
     theta = 1.0
+    last_gain = 0  # iteration of the last rise of the rounded bound
     for it in range(iterations):
         if it == 0 and first is not None:
             out = first
@@ -976,9 +979,16 @@ def _lagrange(
         if not out.touched.any():
             upper = on_feasible(out)
         if out.bound > best_bound + 1e-9:
+            if rounded(out.bound) > rounded(best_bound):
+                last_gain = it
             best_bound, best_mu, best = out.bound, mu, out
+        log.debug(
+            "lagrange %d: bound %.4f, best %.4f, upper %.4f", it, out.bound, best_bound, upper
+        )
         if rounded(best_bound) >= upper - 1e-9:
             break
+        if it - last_gain >= patience:
+            break  # a plateau: branching gains more than further steps
         s = out.subgradient
         s = np.where((mu <= 0) & (s < 0), 0.0, s)
         norm = float(s @ s)
