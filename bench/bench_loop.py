@@ -32,7 +32,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from cases.lshape import make_case  # noqa: E402
-from fem_adapt import apply_refinement, formulate, solve  # noqa: E402
+from fem_adapt import apply_refinement, formulate, quad_topology, solve  # noqa: E402
 from fem_adapt.adapt import adapt, square_faces  # noqa: E402
 from fem_adapt.transfer import transfer_plan  # noqa: E402
 
@@ -56,7 +56,9 @@ class TimedSimple:
         if self.keep[0] <= mesh.t.shape[1] <= self.keep[1]:
             self.inputs[round] = (mesh, split, history)
         t0 = time.perf_counter()
-        problem = formulate(mesh, split, c=self.c, no_y=~square_faces(history, mesh.t.shape[1]))
+        # As simple_refiner does: refined meshes skip the input check.
+        topo = quad_topology(mesh.p, mesh.t, check=history is None)
+        problem = formulate(topo, split, c=self.c, no_y=~square_faces(history, mesh.t.shape[1]))
         t1 = time.perf_counter()
         solution = solve(problem)
         t2 = time.perf_counter()
@@ -149,7 +151,8 @@ def replay_table(inputs: dict[int, tuple], c: float = 1.0, repeats: int = 3) -> 
             t0 = time.perf_counter()
             fe = case.problem.solve(mesh)
             t1 = time.perf_counter()
-            problem = formulate(mesh, split, c=c, no_y=~square_faces(history, mesh.t.shape[1]))
+            topo = quad_topology(mesh.p, mesh.t, check=history is None)
+            problem = formulate(topo, split, c=c, no_y=~square_faces(history, mesh.t.shape[1]))
             t2 = time.perf_counter()
             solution = solve(problem)
             t3 = time.perf_counter()

@@ -48,6 +48,7 @@ from .formulation import formulate
 from .mark import Marking, mark
 from .solve import solve as solve_refinement
 from .templates import MeshHistory, RefinedMesh, apply_refinement
+from .topology import quad_topology
 from .transfer import transfer_plan
 from .validate import validate_refinement
 
@@ -289,7 +290,10 @@ def simple_refiner(
 
     def refine(mesh, split, history, round, previous=None):  # noqa: A002 (the protocol's name)
         no_y = None if y_faces == "all" else ~square_faces(history, mesh.t.shape[1])
-        problem = formulate(mesh, split, c=c, scheme=scheme, no_y=no_y)
+        # A mesh with a history came out of apply_refinement (and the loop's
+        # validation): only the user's first mesh needs the full check.
+        topo = quad_topology(mesh.p, mesh.t, check=history is None)
+        problem = formulate(topo, split, c=c, scheme=scheme, no_y=no_y)
         return apply_refinement(mesh, solve_refinement(problem, method), history=history)
 
     refine.__name__ = f"simple_refiner(c={c:g}, y_faces={y_faces})"
