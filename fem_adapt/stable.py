@@ -31,6 +31,7 @@ branching on regions).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 import weakref
@@ -38,6 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import Bounds, milp
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError, _preview
 from .formulation import RefinementProblem, formulate, indicators
@@ -873,14 +876,82 @@ def _lagrange_pairs(problem: StableProblem, g: StripGraph, reg: np.ndarray, stat
     return ids, edges, lam
 
 
+class _ComponentCache:
+    """T-joins of one relaxation graph under changing weights (Lagrangian steps).
+
+    Without the free boundary node the strip graph falls apart into many
+    components (57k on a 110k-face L-shape round, the largest with 47k of 280k
+    nodes), and a minimum T-join is the union of the components' own. A step
+    changes the weights of a few regions only, so only the components holding
+    a changed edge are matched again; the others keep their previous T-join.
+    """
+
+    def __init__(self, g: StripGraph):
+        self.g = g
+        inner = g.v != g.boundary_node
+        n = g.n_nodes
+        _, self.comp = connected_components(
+            coo_matrix(
+                (np.ones(int(inner.sum()), dtype=np.int8), (g.u[inner], g.v[inner])), shape=(n, n)
+            ),
+            directed=False,
+        )
+        self.edge_comp = self.comp[g.u]  # ``u`` is never the boundary node
+        self.weight: np.ndarray | None = None
+        self.used = np.zeros(g.u.size, dtype=bool)
+        self.info: dict = {}
+
+    def solve(self, weight: np.ndarray, **kw) -> tuple[np.ndarray, dict]:
+        g = self.g
+        if self.weight is None:
+            sub_edges = np.arange(g.u.size)
+            sub = dataclasses.replace(g, weight=weight)
+        else:
+            changed = np.zeros(int(self.comp.max()) + 1, dtype=bool)
+            changed[self.edge_comp[weight != self.weight]] = True
+            if not changed.any():
+                return np.flatnonzero(self.used), self.info
+            node_in = changed[self.comp]
+            node_in[g.boundary_node] = False
+            nodes = np.append(np.flatnonzero(node_in), g.boundary_node)
+            index = np.full(g.n_nodes, -1, dtype=np.int64)
+            index[nodes] = np.arange(nodes.size)
+            sub_edges = np.flatnonzero(changed[self.edge_comp])
+            sub = StripGraph(
+                n_nodes=int(nodes.size),
+                u=index[g.u[sub_edges]],
+                v=index[g.v[sub_edges]],
+                weight=weight[sub_edges],
+                label=g.label[sub_edges],
+                face=g.face,
+                odd=g.odd[nodes],
+                node_face=g.node_face[nodes],
+            )
+        used, _, info = min_tjoin(sub, **kw)
+        self.used[sub_edges] = False
+        self.used[sub_edges[used]] = True
+        self.weight = weight.copy()
+        self.info = info
+        return np.flatnonzero(self.used), info
+
+
 def _relaxation(
     problem: StableProblem,
     state: np.ndarray,
     backend: str,
     mu: np.ndarray | None = None,
     hint: dict | None = None,
+    cache: dict | None = None,
 ) -> _Relaxed:
-    g, reg, constant = _stable_graph(problem, state)
+    # ``cache`` carries the graph of this state and its component T-joins from one
+    # Lagrangian step to the next.
+    if cache is not None and "graph" in cache:
+        g, reg, constant = cache["graph"]
+    else:
+        g, reg, constant = _stable_graph(problem, state)
+        if cache is not None:
+            cache["graph"] = (g, reg, constant)
+            cache["components"] = _ComponentCache(g)
     r = problem.n_regions
     weight = plain_weight = g.weight
     ids = edges = lam = None
@@ -910,9 +981,11 @@ def _relaxation(
     if hint is not None:
         radius = max(radius, hint.get("radius", 0.0))
     localize = bool(np.isfinite(radius))
-    used, _, info = min_tjoin(
-        g, backend=backend, radius=radius if localize else None, localize=localize
-    )
+    kw = dict(backend=backend, radius=radius if localize else None, localize=localize)
+    if cache is not None:
+        used, info = cache["components"].solve(weight, **kw)
+    else:
+        used, _, info = min_tjoin(g, **kw)
     if hint is not None and "radius" in info:
         hint["radius"] = info["radius"]
     split = problem.base.mandatory.copy()
@@ -971,11 +1044,12 @@ def _lagrange(
     best_bound, best_mu, best = -np.inf, mu, None
     theta = 1.0
     last_gain = 0  # iteration of the last rise of the rounded bound
+    cache: dict | None = {} if iterations > 1 else None
     for it in range(iterations):
         if it == 0 and first is not None:
             out = first
         else:
-            out = _relaxation(problem, state, backend, mu, hint)
+            out = _relaxation(problem, state, backend, mu, hint, cache)
         if not out.touched.any():
             upper = on_feasible(out)
         if out.bound > best_bound + 1e-9:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import Counter
 from pathlib import Path
@@ -120,6 +121,34 @@ def test_lagrangian_bound_closes_the_gap_of_a_dense_front(c):
     assert plain.bound < fast.objective - 1
     assert plain.bound < fast.info["root_bound"] <= fast.objective + 1e-9
     assert fast.objective - fast.info["root_bound"] < 0.5 * (fast.objective - plain.bound)
+
+
+def test_component_cache_equals_fresh_tjoins():
+    """Re-matching only the components whose weights changed gives the optimum."""
+    from fem_adapt.stable import _ComponentCache, _propagate, _stable_graph
+    from fem_adapt.tjoin import min_tjoin
+
+    problem = _circle_front_problem(12, 1.0, 3)
+    g, _, _ = _stable_graph(problem, _propagate(problem, problem.state))
+    cache = _ComponentCache(g)
+    rng = np.random.default_rng(5)
+    weight = g.weight.copy()
+    assert cache.comp.max() > 10  # the instance really has many components
+    for step in range(12):
+        if step:
+            # A Lagrangian-like step: a few weights go up by quarter units.
+            touched = rng.choice(weight.size, size=int(rng.integers(1, 20)), replace=False)
+            weight[touched] += 0.25 * rng.integers(1, 8, size=touched.size)
+        used, _ = cache.solve(weight.copy())
+        fresh, value, _ = min_tjoin(dataclasses.replace(g, weight=weight.copy()))
+        assert weight[used].sum() == pytest.approx(value)
+        assert weight[fresh].sum() == pytest.approx(value)
+        # The cached join is a T-join: odd degree exactly at T.
+        deg = np.bincount(g.u[used], minlength=g.n_nodes) + np.bincount(
+            g.v[used], minlength=g.n_nodes
+        )
+        parity = (deg % 2 == 1)[:-1]
+        assert np.array_equal(parity, g.odd[:-1])
 
 
 def _airfoil_select(mesh, topo):
