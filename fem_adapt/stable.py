@@ -1102,6 +1102,25 @@ def solve_stable_tjoin(
     opened, or every one frozen) provide up front. Exact when the search ends;
     on a node or time limit the incumbent is returned with the smallest open
     bound and ``optimal=False``.
+
+    Parameters
+    ----------
+    problem : StableProblem
+    backend : {"auto", "fusion-blossom", "pymatching"}
+        Matching library of every relaxation (:func:`fem_adapt.tjoin.min_tjoin`).
+    node_limit, time_limit : int, float
+        Stop the search there and return the incumbent with its bound.
+    root_iterations, node_iterations : int
+        Lagrangian steps at the root and at every other node.
+    max_branch : int
+        At most this many regions split a node.
+    skip_frozen_dive : bool
+        Run the all-frozen dive only when the all-open dive found nothing.
+
+    Returns
+    -------
+    StableSolution
+        With ``nodes``, ``bound`` and ``info["root_bound"]``.
     """
     import heapq
 

@@ -366,6 +366,12 @@ def min_tjoin(
 ) -> tuple[np.ndarray, float, dict]:
     """Minimum T-join of a strip graph with non-negative weights.
 
+    Parameters
+    ----------
+    g : StripGraph
+    backend, localize, radius, reduce
+        As for :func:`solve_tjoin`.
+
     Returns
     -------
     used : (K,) int array
