@@ -23,7 +23,16 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.linalg import splu
-from skfem import CellBasis, ElementQuad1, ElementQuad2, ElementVector, MeshQuad1
+from skfem import (
+    CellBasis,
+    ElementQuad1,
+    ElementQuad2,
+    ElementVector,
+    FacetBasis,
+    MeshQuad1,
+    asm,
+    condense,
+)
 from skfem.element import Element
 
 from fem_adapt.errors import FemAdaptError, InvalidProblemError
@@ -280,6 +289,23 @@ def linear_solve(
             f"(singular or badly scaled system of size {a.shape[0]})"
         )
     return x
+
+
+def add_facet_loads(b: np.ndarray, mesh: MeshQuad1, elem: Element, form, loads) -> np.ndarray:
+    """``b`` plus ``form`` assembled on every ``(facets, g)`` of ``loads`` with ``f = g(x)``."""
+    for facets, g in loads:
+        if len(facets):
+            fb = FacetBasis(mesh, elem, facets=facets)
+            b = b + asm(form, fb, f=g(np.asarray(fb.global_coordinates())))
+    return b
+
+
+def solve_condensed(
+    a: csr_matrix, b: np.ndarray, u: np.ndarray, fixed: np.ndarray, basis, method: str
+) -> None:
+    """Solve for the free DOFs of ``u`` in place; the ``fixed`` ones keep their values."""
+    a_i, b_i, _, interior = condense(a, b, x=u, D=fixed)
+    u[interior] = linear_solve(a_i, b_i, method, points=basis.doflocs[:, interior])
 
 
 class Timer:

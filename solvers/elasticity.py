@@ -13,7 +13,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-from skfem import BilinearForm, CellBasis, FacetBasis, LinearForm, MeshQuad1, asm, condense
+from skfem import BilinearForm, CellBasis, LinearForm, MeshQuad1, asm
 from skfem.element import Element
 from skfem.helpers import ddot, dot, sym_grad, trace
 from skfem.models.elasticity import lame_parameters, plane_stress
@@ -24,11 +24,12 @@ from .base import (
     Coefficient,
     FESolution,
     Timer,
+    add_facet_loads,
     boundary_facets,
     element_coefficient,
     evaluate_data,
     lagrange_element,
-    linear_solve,
+    solve_condensed,
 )
 
 __all__ = ["Elasticity", "lame"]
@@ -131,17 +132,10 @@ class Elasticity:
             )
             xq = np.asarray(basis.global_coordinates())
             b = asm(_load, basis, f=evaluate_data(self.body_force, xq, xq.shape))
-            for facets, g in self.neumann(mesh):
-                if len(facets):
-                    fb = FacetBasis(mesh, basis.elem, facets=facets)
-                    xf = np.asarray(fb.global_coordinates())
-                    b = b + asm(_load, fb, f=g(xf))
+            b = add_facet_loads(b, mesh, basis.elem, _load, self.neumann(mesh))
             u = np.zeros(basis.N)
             fixed = self._supports(mesh, basis, u)
-            a_i, b_i, _, interior = condense(a, b, x=u, D=fixed)
-            u[interior] = linear_solve(
-                a_i, b_i, self.linear_solver, points=basis.doflocs[:, interior]
-            )
+            solve_condensed(a, b, u, fixed, basis, self.linear_solver)
         return FESolution(
             problem=self,
             basis=basis,

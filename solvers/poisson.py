@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-from skfem import BilinearForm, CellBasis, FacetBasis, LinearForm, MeshQuad1, asm, condense
+from skfem import BilinearForm, CellBasis, LinearForm, MeshQuad1, asm
 from skfem.element import Element
 from skfem.helpers import dot, grad
 
@@ -22,11 +22,12 @@ from .base import (
     Coefficient,
     FESolution,
     Timer,
+    add_facet_loads,
     boundary_facets,
     element_coefficient,
     evaluate_data,
     lagrange_element,
-    linear_solve,
+    solve_condensed,
 )
 
 __all__ = ["Poisson"]
@@ -108,11 +109,7 @@ class Poisson:
             a = asm(_diffusion, basis, kappa=kappa)
             xq = np.asarray(basis.global_coordinates())
             b = asm(_load, basis, f=evaluate_data(self.source, xq, xq.shape[1:]))
-            for facets, g in self.neumann(mesh):
-                if len(facets):
-                    fb = FacetBasis(mesh, basis.elem, facets=facets)
-                    xf = np.asarray(fb.global_coordinates())
-                    b = b + asm(_load, fb, f=g(xf))
+            b = add_facet_loads(b, mesh, basis.elem, _load, self.neumann(mesh))
             u = np.zeros(basis.N)
             dirichlet = self._dirichlet_dofs(mesh, basis)
             if self.dirichlet is not None and len(dirichlet):
@@ -120,10 +117,7 @@ class Poisson:
                     self.dirichlet, basis.doflocs[:, dirichlet], (len(dirichlet),)
                 )
             if len(dirichlet):
-                a_i, b_i, _, interior = condense(a, b, x=u, D=dirichlet)
-                u[interior] = linear_solve(
-                    a_i, b_i, self.linear_solver, points=basis.doflocs[:, interior]
-                )
+                solve_condensed(a, b, u, dirichlet, basis, self.linear_solver)
             else:
                 raise InvalidProblemError("pure Neumann problems are not supported")
         return FESolution(
