@@ -965,16 +965,7 @@ def _relaxation(
         mu_region = np.bincount(ids // _PAIRS, weights=m, minlength=r)
         has = lam >= 0
         weight[lam[has]] += mu_region[has]
-        g = StripGraph(
-            n_nodes=g.n_nodes,
-            u=g.u,
-            v=g.v,
-            weight=weight,
-            label=g.label,
-            face=g.face,
-            odd=g.odd,
-            node_face=g.node_face,
-        )
+        g = dataclasses.replace(g, weight=weight)
     # Multipliers inflate a few weights; the first ball should follow the plain costs,
     # or start where the last solve of this search ended (``hint``).
     radius = 4.0 + 0.5 * float(plain_weight.max(initial=1.0))
@@ -1075,28 +1066,30 @@ def _lagrange(
     return best_bound, best_mu, best
 
 
-def _repair(problem, state, out, mu, backend, hint, on_feasible, steps: int = 4) -> None:
-    """Primal heuristic: open (or freeze) the regions that break the rules, solve again.
+def _dive(problem, state, out, fix, mu, backend, hint, on_feasible, steps: int) -> int:
+    """Primal heuristic: set the regions that break the rules to ``fix``, solve again.
 
-    Run from a node's best Lagrangian solution, whose few violations such a
-    dive usually settles; every refinement that obeys the rules is offered to
-    ``on_feasible``.
+    Repeated until a refinement obeys the rules (it is offered to
+    ``on_feasible``) or ``steps`` relaxations are spent. Started at the root for
+    the first incumbents, and from a node's best Lagrangian solution, whose few
+    violations such a dive usually settles. Returns the relaxations solved.
     """
-    for fix in (OPEN, FROZEN):
-        current, relaxed = state, out
-        for _ in range(steps):
-            current = current.copy()
-            current[relaxed.touched] = fix
-            current = _propagate(problem, current)
-            if current is None:
-                break
-            try:
-                relaxed = _relaxation(problem, current, backend, mu, hint)
-            except _Unmatchable:
-                break
-            if not relaxed.touched.any():
-                on_feasible(relaxed)
-                break
+    solved = 0
+    for _ in range(steps):
+        state = state.copy()
+        state[out.touched] = fix
+        state = _propagate(problem, state)
+        if state is None:
+            break
+        try:
+            out = _relaxation(problem, state, backend, mu, hint)
+        except _Unmatchable:
+            break
+        solved += 1
+        if not out.touched.any():
+            on_feasible(out)
+            break
+    return solved
 
 
 def solve_stable_tjoin(
@@ -1184,29 +1177,22 @@ def solve_stable_tjoin(
     hint: dict = {}  # the ball radius that sufficed last, for the next relaxation
     root_state = _propagate(problem, problem.state)
     root_out = None  # the root's relaxation at zero multipliers, shared with the search
-    for fix in (OPEN, FROZEN):
-        if best is not None and skip_frozen_dive:
-            break
-        state = root_state
-        for _ in range(max(1, r)):
-            if state is None or nodes >= node_limit // 4:
+    if root_state is not None:
+        try:
+            root_out = _relaxation(problem, root_state, backend, zero, hint)
+            nodes += 1
+        except _Unmatchable:
+            pass  # the search below reports it
+    if root_out is not None and not root_out.touched.any():
+        on_feasible(root_out)
+    elif root_out is not None:
+        for fix in (OPEN, FROZEN):
+            if best is not None and skip_frozen_dive:
                 break
-            try:
-                if state is root_state and root_out is not None:
-                    out = root_out
-                else:
-                    nodes += 1
-                    out = _relaxation(problem, state, backend, zero, hint)
-                    if state is root_state:
-                        root_out = out
-            except _Unmatchable:
-                break
-            if not out.touched.any():
-                on_feasible(out)
-                break
-            state = state.copy()
-            state[out.touched] = fix
-            state = _propagate(problem, state)
+            steps = min(max(1, r), node_limit // 4 - nodes)
+            nodes += _dive(
+                problem, root_state, root_out, fix, zero, backend, hint, on_feasible, steps
+            )
 
     counter = 0
     # Among equal bounds the newest node first: a depth-first tie-break.
@@ -1255,7 +1241,8 @@ def solve_stable_tjoin(
         if root:
             root_bound = bound
         if out.touched.any() and repair_every and (root or nodes % repair_every == 0):
-            _repair(problem, state, out, mu, backend, hint, on_feasible)
+            for fix in (OPEN, FROZEN):
+                _dive(problem, state, out, fix, mu, backend, hint, on_feasible, 4)
         log.debug(
             "stable node %d: bound %.3f (parent %.3f), incumbent %.3f, %d regions break rules, "
             "%.2f s",
