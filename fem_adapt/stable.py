@@ -36,17 +36,16 @@ import logging
 import time
 import weakref
 from dataclasses import dataclass, field
+from math import lcm
 
 import numpy as np
 from scipy.optimize import Bounds, milp
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError, _preview
 from .formulation import RefinementProblem, formulate, indicators
 from .milp import RowBuilder
 from .stripgraph import TURN, StripGraph
-from .tjoin import _integer_scale, _Unmatchable, min_tjoin
+from .tjoin import TJoinCache, _integer_scale, _Unmatchable, min_tjoin
 from .topology import QuadTopology, sub_topology
 
 __all__ = [
@@ -626,6 +625,8 @@ def solve_stable_milp(problem: StableProblem, *, time_limit: float = 60.0) -> St
 
 LABEL_X = -3
 LABEL_LAMBDA = -4
+#: ``label`` of a region's opening edge in a search graph (its two long edges in one).
+LABEL_OPENING = -5
 
 
 _GRAPH_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -828,6 +829,10 @@ _INNER_SLOTS = [S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1]
 _PAIRS = len(_INNER_SLOTS) + 2
 #: Multipliers live on this grid so that every weight scales exactly to integers.
 _MU_GRID = 4.0
+#: ``backend="auto"`` keeps one fusion-blossom session for a search up to this
+#: integer weight scale (its solve time grows with the scale; finer costs go
+#: to PyMatching, solve by solve).
+_SESSION_SCALE = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -842,22 +847,17 @@ class _Relaxed:
     touched: np.ndarray  # regions whose grid is used but that are not opened
     subgradient: np.ndarray  # (R * _PAIRS,) y_e - o_R on the pairs in play, else 0
     slack: np.ndarray  # (R,) sum of mu * (o_R - y_e) per region
-    info: dict
 
 
-def _lagrange_pairs(problem: StableProblem, g: StripGraph, reg: np.ndarray, state: np.ndarray):
+def _lagrange_pairs(problem: StableProblem, g: StripGraph, reg: np.ndarray, in_play: np.ndarray):
     """Pairs (region, graph edge) of the valid constraints ``y_e <= o_R``.
 
     A region that is not opened keeps all its edges unsplit, so each of its inner
-    edges (and its grid's X edges) may only be used when it is opened. Only free
-    regions with a lambda edge take part (the others have ``o_R`` fixed).
-    Returns the global pair ids, their graph edges, and each region's lambda edge.
+    edges (and its grid's X edges) may only be used when it is opened. Only the
+    regions ``in_play`` take part (free ones whose ``o_R`` an edge carries).
+    Returns the global pair ids (``R * _PAIRS + slot``) and their graph edges.
     """
     r = problem.n_regions
-    lam = np.full(r, -1, dtype=np.int64)
-    le = np.flatnonzero(g.label == LABEL_LAMBDA)
-    lam[reg[le]] = le
-    in_play = (state == FREE) & (lam >= 0)
     edge_pos = np.full(problem.topology.n_edges, -1, dtype=np.int64)
     mesh_edge = np.flatnonzero(g.label >= 0)
     edge_pos[g.label[mesh_edge]] = mesh_edge
@@ -873,128 +873,244 @@ def _lagrange_pairs(problem: StableProblem, g: StripGraph, reg: np.ndarray, stat
     okx = in_play[xr]
     ids = np.concatenate([pid[ok], (xr * _PAIRS + x_slot)[okx]])
     edges = np.concatenate([pe[ok], xe[okx]])
-    return ids, edges, lam
+    return ids, edges
 
 
-class _ComponentCache:
-    """T-joins of one relaxation graph under changing weights (Lagrangian steps).
+class _Search:
+    """The relaxation graph of one branch and bound, and each node's changes to it.
 
-    Without the free boundary node the strip graph falls apart into many
-    components (57k on a 110k-face L-shape round, the largest with 47k of 280k
-    nodes), and a minimum T-join is the union of the components' own. A step
-    changes the weights of a few regions only, so only the components holding
-    a changed edge are matched again; the others keep their previous T-join.
+    A node's state only freezes or opens some regions that are free at the
+    root, so one graph, the root state's, serves the whole search: freezing a
+    region removes its nine edges and its grid (infinite weights); opening one
+    makes its long edges mandatory (removed, their ends change parity). Every
+    relaxation is then the root graph with other weights and another T, and a
+    :class:`~fem_adapt.tjoin.TJoinSession` keeps one matching solver for all of
+    them (a fresh fusion-blossom graph costs as much as the solve on it).
+    PyMatching (fine fractional costs), or a session that cannot take the
+    weights, falls back to :func:`min_tjoin` per solve.
+
+    The root graph is shrunk first: a free region's lambda pair (nodes 8 and 9,
+    both odd after the flip of the -c edge, with edges ``X -long1- 8 -lambda-
+    9 -long2- Y``) admits exactly two T-joins, the lambda edge alone (closed,
+    cost c) or both long edges (opened, cost 2). So the three edges become one
+    *opening edge* ``X - Y`` of weight ``2 - c`` (it may be negative or zero),
+    used exactly when the region opens, and the two odd nodes go: the matching
+    has two defects fewer per region (12.8k of 21.7k on a 110k-face L-shape
+    round). Regions whose long edge ends at another region's lambda pair keep
+    the pair.
     """
 
-    def __init__(self, g: StripGraph):
-        self.g = g
-        inner = g.v != g.boundary_node
-        n = g.n_nodes
-        _, self.comp = connected_components(
-            coo_matrix(
-                (np.ones(int(inner.sum()), dtype=np.int8), (g.u[inner], g.v[inner])), shape=(n, n)
-            ),
-            directed=False,
-        )
-        self.edge_comp = self.comp[g.u]  # ``u`` is never the boundary node
-        self.weight: np.ndarray | None = None
-        self.used = np.zeros(g.u.size, dtype=bool)
-        self.info: dict = {}
-
-    def solve(self, weight: np.ndarray, **kw) -> tuple[np.ndarray, dict]:
-        g = self.g
-        if self.weight is None:
-            sub_edges = np.arange(g.u.size)
-            sub = dataclasses.replace(g, weight=weight)
-        else:
-            changed = np.zeros(int(self.comp.max()) + 1, dtype=bool)
-            changed[self.edge_comp[weight != self.weight]] = True
-            if not changed.any():
-                return np.flatnonzero(self.used), self.info
-            node_in = changed[self.comp]
-            node_in[g.boundary_node] = False
-            nodes = np.append(np.flatnonzero(node_in), g.boundary_node)
-            index = np.full(g.n_nodes, -1, dtype=np.int64)
-            index[nodes] = np.arange(nodes.size)
-            sub_edges = np.flatnonzero(changed[self.edge_comp])
-            sub = StripGraph(
-                n_nodes=int(nodes.size),
-                u=index[g.u[sub_edges]],
-                v=index[g.v[sub_edges]],
-                weight=weight[sub_edges],
-                label=g.label[sub_edges],
+    def __init__(self, problem: StableProblem, root_state: np.ndarray, backend: str):
+        g, reg, _ = _stable_graph(problem, root_state)
+        self.problem, self.root_state, self.backend = problem, root_state, backend
+        r = problem.n_regions
+        re = problem.region_edges
+        rbase = _graph_base(problem)["rbase"]
+        cost = problem.region_cost
+        edge_pos = np.full(problem.topology.n_edges, -1, dtype=np.int64)
+        mesh_edge = np.flatnonzero(g.label >= 0)
+        edge_pos[g.label[mesh_edge]] = mesh_edge
+        lam = np.full(r, -1, dtype=np.int64)
+        le = np.flatnonzero(g.label == LABEL_LAMBDA)
+        lam[reg[le]] = le
+        long_pos = edge_pos[re[:, [LONG1, LONG2]]] if r else np.zeros((0, 2), dtype=np.int64)
+        odd = g.odd.copy()
+        self.opening = np.full(r, -1, dtype=np.int64)
+        if r:
+            # The pair's nodes (8 and 9, or 8 alone where c = 0 merged them).
+            pair = np.zeros(g.n_nodes, dtype=bool)
+            pair[rbase + 8] = True
+            pair[rbase + 9] = True
+            l1, l2 = long_pos[:, 0], long_pos[:, 1]
+            ok = (root_state == FREE) & (l1 >= 0) & (l2 >= 0) & ((cost == 0) | (lam >= 0))
+            ends = np.zeros((r, 2), dtype=np.int64)
+            for k, e in enumerate((l1, l2)):
+                ee = np.maximum(e, 0)
+                # The end of a long edge away from its region's pair.
+                own = (g.u[ee] == rbase + 8) | (g.u[ee] == rbase + 9)
+                ends[:, k] = np.where(own, g.v[ee], g.u[ee])
+                ok &= own | (g.v[ee] == rbase + 8) | (g.v[ee] == rbase + 9)
+            ok &= ~pair[ends[:, 0]] & ~pair[ends[:, 1]]
+            red = np.flatnonzero(ok)
+            drop = np.zeros(g.u.size, dtype=bool)
+            drop[l1[red]] = True
+            drop[l2[red]] = True
+            drop[lam[red][lam[red] >= 0]] = True
+            flipped = red[cost[red] > 0]
+            odd[rbase[flipped] + 8] ^= True
+            odd[rbase[flipped] + 9] ^= True
+            x, y = ends[red, 0], ends[red, 1]
+            swap = x == g.boundary_node
+            x, y = np.where(swap, y, x), np.where(swap, x, y)
+            keep = np.flatnonzero(~drop)
+            self.opening[red] = keep.size + np.arange(red.size)
+            g = StripGraph(
+                n_nodes=g.n_nodes,
+                u=np.concatenate([g.u[keep], x]),
+                v=np.concatenate([g.v[keep], y]),
+                weight=np.concatenate([g.weight[keep], 2.0 - cost[red]]),
+                label=np.concatenate([g.label[keep], np.full(red.size, LABEL_OPENING)]),
                 face=g.face,
-                odd=g.odd[nodes],
-                node_face=g.node_face[nodes],
+                odd=odd,
+                node_face=g.node_face,
             )
-        used, _, info = min_tjoin(sub, **kw)
-        self.used[sub_edges] = False
-        self.used[sub_edges[used]] = True
-        self.weight = weight.copy()
-        self.info = info
-        return np.flatnonzero(self.used), info
+            reg = np.concatenate([reg[keep], red])
+            self.reduced = ok
+            lam = np.full(r, -1, dtype=np.int64)
+            le = np.flatnonzero(g.label == LABEL_LAMBDA)
+            lam[reg[le]] = le
+        else:
+            self.reduced = np.zeros(0, dtype=bool)
+        self.g, self.reg, self.lam = g, reg, lam
+        edge_pos = np.full(problem.topology.n_edges, -1, dtype=np.int64)
+        mesh_edge = np.flatnonzero(g.label >= 0)
+        edge_pos[g.label[mesh_edge]] = mesh_edge
+        self.nine = edge_pos[re] if r else np.zeros((0, 9), dtype=np.int64)
+        self.long = (
+            np.where(self.reduced[:, None], self.opening[:, None], self.nine[:, [LONG1, LONG2]])
+            if r
+            else np.zeros((0, 2), dtype=np.int64)
+        )
+        self.gadget = np.flatnonzero((g.label < 0) & (reg >= 0))
+        # Regions whose lambda edge was flipped (active at the root, c > 0, kept).
+        self.flipped = (root_state != FROZEN) & (cost > 0) & ~self.reduced
+        self.lambda_nodes = np.stack([rbase + 8, rbase + 9], axis=1)
+        in_play = (root_state == FREE) & ((lam >= 0) | (self.opening >= 0))
+        self.pairs = _lagrange_pairs(problem, g, reg, in_play)
+        self.loops = np.flatnonzero(g.u == g.v)  # an opening edge from X back to X
+        self.links = np.flatnonzero(g.u != g.v)
+        costs = np.concatenate([[1.0], problem.base.face_costs, cost])
+        unit, exact = _integer_scale(costs, float(np.abs(costs).sum()))
+        scale = lcm(int(unit), int(_MU_GRID))
+        self.session = None
+        if backend == "fusion-blossom" or (backend == "auto" and exact and scale <= _SESSION_SCALE):
+            links = self.links
+            self.session = TJoinCache(
+                dataclasses.replace(
+                    g, u=g.u[links], v=g.v[links], weight=g.weight[links], label=g.label[links]
+                ),
+                scale,
+            )
+
+    def node(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Weights, T, mandatory mesh edges and constant of the relaxation at ``state``."""
+        problem, g = self.problem, self.g
+        fixed = self.root_state != FREE
+        if np.any(state[fixed] != self.root_state[fixed]):  # pragma: no cover - invariant
+            raise SolverError("internal error: a node changes a region fixed at the root")
+        changed = state != self.root_state
+        weight = g.weight.copy()
+        odd = g.odd.copy()
+        frozen = changed & (state == FROZEN)
+        if frozen.any():
+            e = self.nine[frozen].ravel()
+            weight[e[e >= 0]] = np.inf
+            weight[self.gadget[frozen[self.reg[self.gadget]]]] = np.inf
+            odd[self.lambda_nodes[frozen & self.flipped].ravel()] ^= True
+        opened = changed & (state == OPEN)
+        if opened.any():
+            e = self.long[opened].ravel()
+            now = np.zeros(g.u.size, dtype=bool)
+            now[e[e >= 0]] = True  # an edge may be long for two regions: once
+            e = np.flatnonzero(now)
+            weight[e] = np.inf
+            ends = np.concatenate([g.u[e], g.v[e]])
+            odd ^= np.bincount(ends, minlength=g.n_nodes) % 2 == 1
+            odd[g.boundary_node] = False
+        mandatory = problem.base.mandatory
+        if (state == OPEN).any():  # the root's opened regions too
+            mandatory = mandatory.copy()
+            mandatory[problem.region_edges[state == OPEN][:, [LONG1, LONG2]].ravel()] = True
+        active = state != FROZEN
+        cost = problem.region_cost
+        # A free region with an opening edge pays its -c only through that edge.
+        constant = (
+            float(mandatory.sum())
+            - float(cost[active].sum())
+            + float(cost[self.reduced & (state == FREE)].sum())
+        )
+        return weight, odd, mandatory, constant
+
+    def tjoin(self, weight: np.ndarray, odd: np.ndarray) -> np.ndarray:
+        """Indices of a minimum T-join's edges (``inf`` weights are absent edges)."""
+        # A loop changes no parity: it belongs in the T-join exactly when it pays.
+        loops = self.loops[weight[self.loops] < 0]
+        links = self.links
+        if self.session is not None:
+            try:
+                used = np.flatnonzero(self.session.solve(weight[links], odd))
+                return np.concatenate([links[used], loops])
+            except ValueError:
+                self.session = None  # weights off the session's grid: solve afresh
+        w = weight[links]
+        keep = np.flatnonzero(np.isfinite(w))
+        neg = keep[w[keep] < 0]
+        g = self.g
+        if neg.size:  # taken by default; the matching may drop them at |w|
+            ends = np.concatenate([g.u[links[neg]], g.v[links[neg]]])
+            odd = odd ^ (np.bincount(ends, minlength=g.n_nodes) % 2 == 1)
+            odd[g.boundary_node] = False
+        wk = np.abs(w[keep])
+        sub = dataclasses.replace(
+            g,
+            u=g.u[links[keep]],
+            v=g.v[links[keep]],
+            weight=wk,
+            label=g.label[links[keep]],
+            odd=odd,
+        )
+        # fusion-blossom takes no zero weights here (min_tjoin rounds them up).
+        backend = "pymatching" if np.any(wk == 0) else self.backend
+        used, _, _ = min_tjoin(sub, backend=backend)
+        in_join = np.zeros(links.size, dtype=bool)
+        in_join[keep[used]] = True
+        in_join[neg] ^= True
+        return np.concatenate([links[in_join], loops])
 
 
-def _relaxation(
-    problem: StableProblem,
-    state: np.ndarray,
-    backend: str,
-    mu: np.ndarray | None = None,
-    hint: dict | None = None,
-    cache: dict | None = None,
-) -> _Relaxed:
-    # ``cache`` carries the graph of this state and its component T-joins from one
-    # Lagrangian step to the next.
-    if cache is not None and "graph" in cache:
-        g, reg, constant = cache["graph"]
-    else:
-        g, reg, constant = _stable_graph(problem, state)
-        if cache is not None:
-            cache["graph"] = (g, reg, constant)
-            cache["components"] = _ComponentCache(g)
+def _relaxation(search: _Search, state: np.ndarray, mu: np.ndarray | None = None) -> _Relaxed:
+    problem, g, reg = search.problem, search.g, search.reg
+    weight, odd, mandatory, constant = search.node(state)
+    plain_weight = weight
     r = problem.n_regions
-    weight = plain_weight = g.weight
-    ids = edges = lam = None
+    ids = edges = None
     mu_region = np.zeros(r)
+    mu_constant = 0.0
     if mu is not None and r:
-        ids, edges, lam = _lagrange_pairs(problem, g, reg, state)
+        ids, edges = search.pairs
+        keep = (state[ids // _PAIRS] == FREE) & np.isfinite(weight[edges])
+        ids, edges = ids[keep], edges[keep]
         m = mu[ids]
         weight = weight.copy()
         np.add.at(weight, edges, m)
-        # o_R = 1 - (lambda dropped): -mu * o_R is a constant plus mu on the lambda edge.
         mu_region = np.bincount(ids // _PAIRS, weights=m, minlength=r)
-        has = lam >= 0
+        # -mu * o_R: on the opening edge (o_R = 1 when it is used), or, with a
+        # lambda pair (o_R = 1 - lambda dropped), a constant plus mu on lambda.
+        lam, opening = search.lam, search.opening
+        has = np.flatnonzero((opening >= 0) & (mu_region != 0))
+        weight[opening[has]] -= mu_region[has]
+        has = np.flatnonzero((lam >= 0) & (opening < 0) & (mu_region != 0))
         weight[lam[has]] += mu_region[has]
-        g = dataclasses.replace(g, weight=weight)
-    # Multipliers inflate a few weights; the first ball should follow the plain costs,
-    # or start where the last solve of this search ended (``hint``).
-    radius = 4.0 + 0.5 * float(plain_weight.max(initial=1.0))
-    if hint is not None:
-        radius = max(radius, hint.get("radius", 0.0))
-    localize = bool(np.isfinite(radius))
-    kw = dict(backend=backend, radius=radius if localize else None, localize=localize)
-    if cache is not None:
-        used, info = cache["components"].solve(weight, **kw)
-    else:
-        used, _, info = min_tjoin(g, **kw)
-    if hint is not None and "radius" in info:
-        hint["radius"] = info["radius"]
-    split = problem.base.mandatory.copy()
+        mu_constant = float(mu_region[has].sum())
+    used = search.tjoin(weight, odd)
+    split = mandatory.copy()
     labels = g.label[used]
     split[labels[labels >= 0]] = True
-    if r:
-        split[problem.region_edges[state == OPEN][:, [LONG1, LONG2]].ravel()] = True
     x = np.zeros(r, dtype=bool)
     x[reg[used][labels == LABEL_X]] = True
     dropped = np.zeros(r, dtype=bool)
     dropped[reg[used][labels == LABEL_LAMBDA]] = True
     opened = (state != FROZEN) & ~dropped
-    # Regions with c = 0 have no lambda edge: opened when the long edges split.
     if r:
+        # Regions with c = 0 have no lambda edge: opened when the long edges split.
         zero_c = (problem.region_cost == 0) & (state == FREE)
         opened[zero_c] = split[problem.region_edges[zero_c][:, LONG1]]
+        with_edge = search.reduced & (state == FREE)
+        opened[with_edge] = False
+        opened[reg[used][labels == LABEL_OPENING]] = True
+        split[problem.region_edges[opened][:, [LONG1, LONG2]].ravel()] = True
     value = float(plain_weight[used].sum()) + constant
-    lagrangian = float(weight[used].sum()) + constant - float(mu_region.sum())
+    lagrangian = float(weight[used].sum()) + constant - mu_constant
     touched = np.zeros(r, dtype=bool)
     subgradient = np.zeros(r * _PAIRS)
     slack = np.zeros(r)
@@ -1007,20 +1123,18 @@ def _relaxation(
             s = in_join[edges] - opened[ids // _PAIRS]
             subgradient[ids] = s
             slack = np.bincount(ids // _PAIRS, weights=-mu[ids] * s, minlength=r)
-    return _Relaxed(split, opened, x, value, lagrangian, touched, subgradient, slack, info)
+    return _Relaxed(split, opened, x, value, lagrangian, touched, subgradient, slack)
 
 
 def _lagrange(
-    problem: StableProblem,
+    search: _Search,
     state: np.ndarray,
-    backend: str,
     mu: np.ndarray,
     upper: float,
     iterations: int,
     on_feasible,
     first: _Relaxed | None = None,
     rounded=float,
-    hint: dict | None = None,
     patience: int = 8,
 ) -> tuple[float, np.ndarray, _Relaxed]:
     """Best Lagrangian bound of a node by projected subgradient steps (Polyak).
@@ -1035,12 +1149,11 @@ def _lagrange(
     best_bound, best_mu, best = -np.inf, mu, None
     theta = 1.0
     last_gain = 0  # iteration of the last rise of the rounded bound
-    cache: dict | None = {} if iterations > 1 else None
     for it in range(iterations):
         if it == 0 and first is not None:
             out = first
         else:
-            out = _relaxation(problem, state, backend, mu, hint, cache)
+            out = _relaxation(search, state, mu)
         if not out.touched.any():
             upper = on_feasible(out)
         if out.bound > best_bound + 1e-9:
@@ -1066,7 +1179,7 @@ def _lagrange(
     return best_bound, best_mu, best
 
 
-def _dive(problem, state, out, fix, mu, backend, hint, on_feasible, steps: int) -> int:
+def _dive(search: _Search, state, out, fix, mu, on_feasible, steps: int) -> int:
     """Primal heuristic: set the regions that break the rules to ``fix``, solve again.
 
     Repeated until a refinement obeys the rules (it is offered to
@@ -1078,11 +1191,11 @@ def _dive(problem, state, out, fix, mu, backend, hint, on_feasible, steps: int) 
     for _ in range(steps):
         state = state.copy()
         state[out.touched] = fix
-        state = _propagate(problem, state)
+        state = _propagate(search.problem, state)
         if state is None:
             break
         try:
-            out = _relaxation(problem, state, backend, mu, hint)
+            out = _relaxation(search, state, mu)
         except _Unmatchable:
             break
         solved += 1
@@ -1174,12 +1287,13 @@ def solve_stable_tjoin(
     # Two quick dives give the first incumbents: fix every violating region open,
     # or every one frozen, until no region violates. Neither is part of the proof.
     zero = np.zeros(r * _PAIRS)
-    hint: dict = {}  # the ball radius that sufficed last, for the next relaxation
     root_state = _propagate(problem, problem.state)
     root_out = None  # the root's relaxation at zero multipliers, shared with the search
+    search = None
     if root_state is not None:
+        search = _Search(problem, root_state, backend)
         try:
-            root_out = _relaxation(problem, root_state, backend, zero, hint)
+            root_out = _relaxation(search, root_state, zero)
             nodes += 1
         except _Unmatchable:
             pass  # the search below reports it
@@ -1190,9 +1304,7 @@ def solve_stable_tjoin(
             if best is not None and skip_frozen_dive:
                 break
             steps = min(max(1, r), node_limit // 4 - nodes)
-            nodes += _dive(
-                problem, root_state, root_out, fix, zero, backend, hint, on_feasible, steps
-            )
+            nodes += _dive(search, root_state, root_out, fix, zero, on_feasible, steps)
 
     counter = 0
     # Among equal bounds the newest node first: a depth-first tie-break.
@@ -1218,16 +1330,14 @@ def solve_stable_tjoin(
             continue
         try:
             bound, mu, out = _lagrange(
-                problem,
+                search,
                 state,
-                backend,
                 mu,
                 best_value,
                 root_iterations if root else node_iterations,
                 on_feasible,
                 first=root_out if root and np.array_equal(state, root_state) else None,
                 rounded=rounded,
-                hint=hint,
             )
             nodes += 1
         except _Unmatchable:
@@ -1242,7 +1352,7 @@ def solve_stable_tjoin(
             root_bound = bound
         if out.touched.any() and repair_every and (root or nodes % repair_every == 0):
             for fix in (OPEN, FROZEN):
-                _dive(problem, state, out, fix, mu, backend, hint, on_feasible, 4)
+                _dive(search, state, out, fix, mu, on_feasible, 4)
         log.debug(
             "stable node %d: bound %.3f (parent %.3f), incumbent %.3f, %d regions break rules, "
             "%.2f s",

@@ -31,7 +31,7 @@ from .formulation import RefinementProblem
 from .solution import RefinementSolution, make_solution
 from .stripgraph import StripGraph, strip_graph
 
-__all__ = ["solve_tjoin", "min_tjoin", "BACKENDS"]
+__all__ = ["solve_tjoin", "min_tjoin", "BACKENDS", "TJoinSession", "TJoinCache"]
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +45,11 @@ _AUTO_SCALE = 4
 
 # fusion-blossom stores weights as 32-bit integers; keep every sum well inside.
 _WEIGHT_BUDGET = 2**29
+
+# Removed edges in a :class:`TJoinSession` weigh this; every finite sum stays below it.
+_SESSION_BIG = 2**28
+# A session's ball covering this share of the graph becomes the whole graph.
+_SESSION_WHOLE = 0.25
 
 # ``reduce="auto"`` contracts the graph when this share of its nodes has degree <= 2.
 _REDUCE_FRACTION = 0.5
@@ -471,6 +476,305 @@ def min_tjoin(
     in_join[sub.edge[used]] = True
     joined = forced | ((group >= 0) & in_join[np.maximum(group, 0)])
     return np.flatnonzero(joined), dual + forced_weight, info
+
+
+class TJoinSession:
+    """Minimum T-joins of one strip graph's edge set under changing weights and T.
+
+    Building fusion-blossom's graph (Python lists, initializer, solver) costs as
+    much as a solve on it; a branch and bound solves hundreds of T-joins on one
+    edge set whose weights and odd set change a little each time. The session
+    builds the solver once and passes each solve's changes as fusion-blossom
+    dynamic weights.
+
+    * An infinite weight removes an edge: it gets a weight no T-join of the
+      other edges reaches, and a T-join that needs one raises
+      :class:`_Unmatchable`.
+    * Negative weights use the standard transformation (the edge is taken by
+      default, its ends change parity, and the matching may drop it at ``|w|``).
+    * Parallel edges are one matching edge weighing the cheapest of them (two
+      parallel edges in a T-join form a cycle, which never pays), so the
+      matching's edge stays the cheapest whatever the weights do.
+    * The matching runs on a ball around T with an ``Omega`` exit as
+      :func:`min_tjoin` does; a T outside the ball or a used exit rebuilds the
+      session on a ball twice as wide.
+
+    Parameters
+    ----------
+    g : StripGraph
+        The edge set (``u``, ``v``) and the first weights and T.
+    scale : int
+        Every weight times ``scale`` must be an integer (``_integer_scale``);
+        a weight that is not raises :class:`ValueError`.
+    radius : float, optional
+        First ball radius (default ``4 + max(w) / 2``); None with
+        ``localize=False`` matches on the whole graph.
+    """
+
+    def __init__(self, g: StripGraph, scale: int, radius: float | None = None, localize=True):
+        self.g = g
+        self.q = int(scale)
+        finite = g.weight[np.isfinite(g.weight)]
+        self.radius = radius if radius is not None else 4.0 + 0.5 * float(finite.max(initial=1.0))
+        self.localize = localize
+        self._solver = None
+        self.builds = 0
+        self.solves = 0
+
+    def _integers(self, weight: np.ndarray) -> np.ndarray:
+        """fusion-blossom weights (even integers) of ``|weight|``; removed edges get BIG."""
+        w = 2.0 * self.q * weight
+        finite = np.isfinite(w)
+        wf = np.where(finite, w, 0.0)
+        iw = np.rint(wf)
+        if np.any(np.abs(iw - wf) > 1e-6):
+            raise ValueError("weights must be positive multiples of 1 / scale")
+        if float(iw.sum()) >= _SESSION_BIG:
+            raise ValueError("weights too large for fusion-blossom's 32-bit sums")
+        return np.where(finite, iw, _SESSION_BIG).astype(np.int64)
+
+    def _build(self, weight: np.ndarray, odd: np.ndarray) -> None:
+        import fusion_blossom as fb
+
+        g = self.g
+        b_node = g.boundary_node
+        odd_nodes = np.flatnonzero(odd)
+        if self.localize:
+            not_b = (g.v != b_node) & np.isfinite(weight)
+            graph = coo_matrix(
+                (np.maximum(weight[not_b], 1e-9), (g.u[not_b], g.v[not_b])),
+                shape=(g.n_nodes, g.n_nodes),
+            ).tocsr()
+            dist = dijkstra(
+                graph, directed=False, indices=odd_nodes, limit=self.radius, min_only=True
+            )
+            inside = np.isfinite(dist)
+            # A session solves many times: a ball that already holds a quarter of
+            # the graph will likely escape and grow; take the whole graph at once.
+            if inside.sum() > _SESSION_WHOLE * g.n_nodes:
+                self.localize = False
+        if not self.localize:
+            inside = np.ones(g.n_nodes, dtype=bool)
+        inside[b_node] = False
+        nodes = np.flatnonzero(inside)
+        n = nodes.size
+        local = np.full(g.n_nodes, -1, dtype=np.int64)
+        local[nodes] = np.arange(n)
+        u_in, v_in = inside[g.u], inside[g.v]
+        v_is_b = g.v == b_node
+        # Edges by their ends in the ball: both, one and the boundary, one and
+        # outside (an exit to Omega; ``u`` may be the outside end).
+        regular = u_in & v_in
+        to_free = (u_in & ~v_in) | (v_in & ~u_in & ~v_is_b)
+        a = np.where(u_in, local[g.u], local[g.v])
+        # Every free end is its own vertex below; key the exits by (end, kind).
+        kind_b = np.where(v_is_b, n, n + 1)
+        bb = np.where(regular, local[g.v], kind_b)
+        member = np.flatnonzero(regular | to_free)
+        lo = np.minimum(a[member], bb[member])
+        hi = np.maximum(a[member], bb[member])
+        key = lo * (n + 2) + hi
+        order = np.argsort(key, kind="stable")
+        member = member[order]
+        key = key[order]
+        start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        k = start.size
+        ga, gb = a[member[start]], bb[member[start]]
+        free_end = gb >= n
+        vb = gb.copy()
+        vb[free_end] = n + np.arange(int(free_end.sum()))
+        self._nodes, self._inside, self._local = nodes, inside, local
+        self._member, self._start = member, start
+        self._group_of = np.repeat(np.arange(k), np.diff(np.append(start, member.size)))
+        self._exit = np.zeros(k, dtype=bool)
+        self._exit[free_end] = gb[free_end] == n + 1
+        self._n = n
+        iw = self._integers(weight[member])
+        group_w = np.minimum.reduceat(iw, start)
+        self._group_w = group_w
+        edges = list(zip(ga.tolist(), vb.tolist(), group_w.tolist(), strict=True))
+        n_total = n + int(free_end.sum())
+        init = fb.SolverInitializer(n_total, edges, list(range(n, n_total)))
+        self._solver = fb.SolverSerial(init)
+        self.builds += 1
+
+    def _solve(self, pattern) -> None:
+        try:
+            self._solver.solve(pattern)
+        except (KeyboardInterrupt, SystemExit):  # pragma: no cover
+            raise
+        except BaseException as exc:  # noqa: BLE001 - pyo3 panics derive from BaseException
+            # An odd component without a free node panics; min_tjoin names its faces.
+            self._solver = None
+            raise ValueError(f"fusion-blossom failed: {exc}") from None
+
+    def solve(self, weight: np.ndarray, odd: np.ndarray) -> np.ndarray:
+        """Edges of a minimum T-join for ``weight`` (one per edge of ``g``) and T = ``odd``.
+
+        Returns a (K,) bool mask over ``g``'s edges.
+        """
+        import fusion_blossom as fb
+
+        g = self.g
+        b_node = g.boundary_node
+        neg = weight < 0
+        odd = odd.copy()
+        if neg.any():
+            flips = np.bincount(g.u[neg], minlength=g.n_nodes) + np.bincount(
+                g.v[neg], minlength=g.n_nodes
+            )
+            odd ^= flips % 2 == 1
+            weight = np.abs(weight)
+        odd[b_node] = False
+        odd_nodes = np.flatnonzero(odd)
+        used = np.zeros(g.u.size, dtype=bool)
+        if odd_nodes.size == 0:
+            return used ^ neg
+        while True:
+            if self._solver is None or not self._inside[odd_nodes].all():
+                self._build(weight, odd)
+            iw = self._integers(weight[self._member])
+            group_w = np.minimum.reduceat(iw, self._start)
+            changed = np.flatnonzero(group_w != self._group_w)
+            self._solver.clear()
+            self._solve(
+                fb.SyndromePattern(
+                    defect_vertices=self._local[odd_nodes].tolist(),
+                    dynamic_weights=list(
+                        zip(changed.tolist(), group_w[changed].tolist(), strict=True)
+                    ),
+                )
+            )
+            self.solves += 1
+            chosen = np.asarray(self._solver.subgraph(), dtype=np.int64)
+            if self._exit[chosen].any():
+                self.radius *= 2.0
+                self._solver = None
+                continue
+            break
+        blocked = chosen[group_w[chosen] >= _SESSION_BIG]
+        if blocked.size:
+            # Only removed edges could fix T's parity there.
+            raise _Unmatchable(g.node_face[g.u[self._member[self._start[blocked]]]])
+        # The cheapest member of each chosen group (the first of equals).
+        m = self._member.size
+        is_min = iw == group_w[self._group_of]
+        first_min = np.minimum.reduceat(np.where(is_min, np.arange(m), m), self._start)
+        used[self._member[first_min[chosen]]] = True
+        return used ^ neg
+
+
+class TJoinCache:
+    """Minimum T-joins of one edge set, re-solving only the components that changed.
+
+    Without the free boundary node a strip graph falls apart into many
+    components (57k on a 110k-face L-shape stable round, the largest with 47k
+    of 284k nodes), and a minimum T-join is the union of the components' own.
+    A Lagrangian step or a branch changes the weights and T of a few regions
+    only, so only the components holding a change are matched again, each
+    group of them in a :class:`TJoinSession` kept for the next time the same
+    group changes; the others keep their previous T-join.
+
+    Parameters
+    ----------
+    g : StripGraph
+        The edge set (loops not allowed).
+    scale : int
+        As for :class:`TJoinSession`.
+    max_sessions : int
+        Sessions kept (the oldest go first).
+    """
+
+    def __init__(self, g: StripGraph, scale: int, max_sessions: int = 8):
+        self.g, self.q, self.max_sessions = g, int(scale), max_sessions
+        inner = g.v != g.boundary_node
+        n = g.n_nodes
+        _, self.comp = connected_components(
+            coo_matrix(
+                (np.ones(int(inner.sum()), dtype=np.int8), (g.u[inner], g.v[inner])), shape=(n, n)
+            ),
+            directed=False,
+        )
+        self.n_comp = int(self.comp.max()) + 1
+        self.size = np.bincount(self.comp, minlength=self.n_comp)
+        self.edge_comp = self.comp[g.u]  # ``u`` is never the boundary node
+        self.weight: np.ndarray | None = None
+        self.odd: np.ndarray | None = None
+        self.used = np.zeros(g.u.size, dtype=bool)
+        self.sessions: dict[int, tuple] = {}  # (components, edges, nodes, session)
+        self._counter = 0
+        self.solves = 0
+
+    def _session(self, changed: np.ndarray, weight: np.ndarray, odd: np.ndarray) -> tuple:
+        g = self.g
+        edges = np.flatnonzero(changed[self.edge_comp])
+        node_in = changed[self.comp]
+        node_in[g.boundary_node] = False
+        nodes = np.append(np.flatnonzero(node_in), g.boundary_node)
+        index = np.full(g.n_nodes, -1, dtype=np.int64)
+        index[nodes] = np.arange(nodes.size)
+        sub = StripGraph(
+            n_nodes=int(nodes.size),
+            u=index[g.u[edges]],
+            v=index[g.v[edges]],
+            weight=weight[edges],
+            label=g.label[edges],
+            face=g.face,
+            odd=odd[nodes],
+            node_face=g.node_face[nodes],
+        )
+        return changed, edges, nodes, TJoinSession(sub, self.q)
+
+    def solve(self, weight: np.ndarray, odd: np.ndarray) -> np.ndarray:
+        """A (K,) bool mask of a minimum T-join's edges; as :meth:`TJoinSession.solve`."""
+        g = self.g
+        odd = odd.copy()
+        odd[g.boundary_node] = False
+        changed = np.zeros(self.n_comp, dtype=bool)
+        if self.weight is None:
+            changed[:] = True
+        else:
+            changed[self.edge_comp[weight != self.weight]] = True
+            changed[self.comp[np.flatnonzero(odd != self.odd)]] = True
+            changed[self.comp[g.boundary_node]] = False
+        if not changed.any():
+            return self.used.copy()
+        # A session over more components than changed is as exact (the extra ones
+        # are matched again): reuse the newest that covers the change, else grow
+        # the newest one's set, so that repeated steps settle on one session.
+        size = self.size
+        need = int(size[changed].sum())
+        entry = None
+        for key in reversed(list(self.sessions)):
+            covers = self.sessions[key][0]
+            # ... but not one much larger than the change (the first, whole solve).
+            if not (changed & ~covers).any() and size[covers].sum() <= 2 * need + 1000:
+                entry = self.sessions.pop(key)
+                break
+        if entry is None:
+            if self.sessions:
+                newest = self.sessions[next(reversed(self.sessions))][0]
+                grown = changed | newest
+                if size[grown].sum() <= 2 * need + 1000:
+                    changed = grown
+            entry = self._session(changed, weight, odd)
+        _, edges, nodes, session = entry
+        log.debug(
+            "tjoin cache: %d changed nodes, session of %d (%d builds so far)",
+            need,
+            nodes.size,
+            session.builds,
+        )
+        used = session.solve(weight[edges], odd[nodes])
+        self._counter += 1
+        self.sessions[self._counter] = entry  # newest last
+        while len(self.sessions) > self.max_sessions:
+            self.sessions.pop(next(iter(self.sessions)))
+        self.used[edges] = used
+        self.weight = weight.copy()
+        self.odd = odd
+        self.solves += 1
+        return self.used.copy()
 
 
 class _Unmatchable(Exception):

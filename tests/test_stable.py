@@ -108,11 +108,12 @@ def _circle_front_problem(n: int, c: float, rounds: int):
 @pytest.mark.parametrize("c", [1.0, 2.0])
 def test_lagrangian_bound_closes_the_gap_of_a_dense_front(c):
     """The plain relaxation breaks the rules and bounds low; the multipliers fix both."""
-    from fem_adapt.stable import _PAIRS, _propagate, _relaxation
+    from fem_adapt.stable import _PAIRS, _propagate, _relaxation, _Search
 
     problem = _circle_front_problem(12, c, 3)
     state = _propagate(problem, problem.state)
-    plain = _relaxation(problem, state, "auto", np.zeros(problem.n_regions * _PAIRS))
+    search = _Search(problem, state, "auto")
+    plain = _relaxation(search, state, np.zeros(problem.n_regions * _PAIRS))
     fast = solve_stable_tjoin(problem)
     ref = solve_stable_milp(problem, time_limit=60)
     assert plain.touched.any()  # the instance needs more than the plain relaxation
@@ -123,32 +124,73 @@ def test_lagrangian_bound_closes_the_gap_of_a_dense_front(c):
     assert fast.objective - fast.info["root_bound"] < 0.5 * (fast.objective - plain.bound)
 
 
-def test_component_cache_equals_fresh_tjoins():
-    """Re-matching only the components whose weights changed gives the optimum."""
-    from fem_adapt.stable import _ComponentCache, _propagate, _stable_graph
+def _reference_tjoin(g, weight, odd):
+    """A fresh minimum T-join (PyMatching) with inf edges dropped and negative ones flipped."""
     from fem_adapt.tjoin import min_tjoin
 
+    keep = np.flatnonzero(np.isfinite(weight))
+    neg = keep[weight[keep] < 0]
+    ends = np.concatenate([g.u[neg], g.v[neg]])
+    odd = odd ^ (np.bincount(ends, minlength=g.n_nodes) % 2 == 1)
+    odd[-1] = False
+    sub = dataclasses.replace(
+        g, u=g.u[keep], v=g.v[keep], weight=np.abs(weight[keep]), label=g.label[keep], odd=odd
+    )
+    _, value, _ = min_tjoin(sub, backend="pymatching")
+    return value + float(weight[neg].sum())
+
+
+@pytest.mark.parametrize("kind", ["session", "cache"])
+def test_tjoin_session_and_cache_equal_fresh_tjoins(kind):
+    """One matching solver under changing weights (quarter steps, removed, negative
+    and zero edges) and T gives the optimum every time."""
+    from fem_adapt.stable import _propagate, _Search
+    from fem_adapt.tjoin import TJoinCache, TJoinSession
+
     problem = _circle_front_problem(12, 1.0, 3)
-    g, _, _ = _stable_graph(problem, _propagate(problem, problem.state))
-    cache = _ComponentCache(g)
+    search = _Search(problem, _propagate(problem, problem.state), "auto")
+    g = search.g
+    links = search.links
+    g = dataclasses.replace(
+        g, u=g.u[links], v=g.v[links], weight=g.weight[links], label=g.label[links]
+    )
+    solver = TJoinSession(g, 4) if kind == "session" else TJoinCache(g, 4)
+    if kind == "cache":
+        assert solver.n_comp > 10  # the instance really has many components
     rng = np.random.default_rng(5)
     weight = g.weight.copy()
-    assert cache.comp.max() > 10  # the instance really has many components
-    for step in range(12):
+    odd = g.odd.copy()
+    seen = np.zeros(4, dtype=int)  # solves with negative, zero, removed weights; all solves
+    for step in range(24):
         if step:
-            # A Lagrangian-like step: a few weights go up by quarter units.
             touched = rng.choice(weight.size, size=int(rng.integers(1, 20)), replace=False)
-            weight[touched] += 0.25 * rng.integers(1, 8, size=touched.size)
-        used, _ = cache.solve(weight.copy())
-        fresh, value, _ = min_tjoin(dataclasses.replace(g, weight=weight.copy()))
+            weight[touched] += 0.25 * rng.integers(-6, 8, size=touched.size)
+            if step % 3 == 0:  # remove a few edges, make one mandatory (its ends flip)
+                weight[rng.choice(weight.size, size=3, replace=False)] = np.inf
+                e = int(rng.integers(weight.size))
+                if np.isfinite(weight[e]) and g.v[e] != g.boundary_node:
+                    odd[[g.u[e], g.v[e]]] ^= True
+                    weight[e] = np.inf
+            if step % 4 == 1:  # T alone changes: both ends of an edge flip
+                e = int(rng.integers(weight.size))
+                if g.v[e] != g.boundary_node:
+                    odd[[g.u[e], g.v[e]]] ^= True
+        try:
+            value = _reference_tjoin(g, weight, odd)
+        except Exception:  # noqa: BLE001 - the random removals cut off an odd component
+            with pytest.raises(Exception):  # noqa: B017
+                solver.solve(weight.copy(), odd.copy())
+            weight, odd = g.weight.copy(), g.odd.copy()
+            continue
+        used = solver.solve(weight.copy(), odd.copy())
+        seen += [(weight < 0).any(), (weight == 0).any(), np.isinf(weight).any(), 1]
+        assert np.isfinite(weight[used]).all()
         assert weight[used].sum() == pytest.approx(value)
-        assert weight[fresh].sum() == pytest.approx(value)
-        # The cached join is a T-join: odd degree exactly at T.
         deg = np.bincount(g.u[used], minlength=g.n_nodes) + np.bincount(
             g.v[used], minlength=g.n_nodes
         )
-        parity = (deg % 2 == 1)[:-1]
-        assert np.array_equal(parity, g.odd[:-1])
+        assert np.array_equal((deg % 2 == 1)[:-1], odd[:-1])
+    assert seen.min() >= 5, seen  # the cases above really occurred
 
 
 def _airfoil_select(mesh, topo):
