@@ -48,8 +48,12 @@ _WEIGHT_BUDGET = 2**29
 
 # Removed edges in a :class:`TJoinSession` weigh this; every finite sum stays below it.
 _SESSION_BIG = 2**28
-# A session's ball covering this share of the graph becomes the whole graph.
-_SESSION_WHOLE = 0.25
+# A ball this large (share of the graph) that escapes gives way to the whole graph.
+_ESCAPED_WHOLE = 0.1
+# A first ball covering this share of the graph becomes the whole graph: T this
+# dense on L-shape rounds escapes (strips through faces where no y may turn are
+# long), and the escaped ball costs a fifth of the whole solve on top.
+_DENSE_WHOLE = 0.12
 
 # ``reduce="auto"`` contracts the graph when this share of its nodes has degree <= 2.
 _REDUCE_FRACTION = 0.5
@@ -434,7 +438,7 @@ def min_tjoin(
         if localize:
             dist = dijkstra(graph, directed=False, indices=odd, limit=r, min_only=True)
             inside = np.isfinite(dist)
-            if inside.sum() > 0.4 * g.n_nodes:
+            if inside.sum() > (0.4 if rounds > 1 else _DENSE_WHOLE) * g.n_nodes:
                 # Most of the graph already: one solve of all of it beats more doublings.
                 localize = False
                 inside[:] = True
@@ -464,6 +468,10 @@ def min_tjoin(
         if not localize:  # pragma: no cover - the full graph has no omega edges
             raise SolverError("internal error: omega used on the full graph")
         r *= 2.0
+        if sub.n > _ESCAPED_WHOLE * g.n_nodes:
+            # Odd nodes this dense that still escape sit on long strips (faces
+            # where no y may turn): doubling again would cover most of the graph.
+            localize = False
     info.update(
         rounds=rounds,
         radius=float(r) if localize else np.inf,
@@ -549,9 +557,7 @@ class TJoinSession:
                 graph, directed=False, indices=odd_nodes, limit=self.radius, min_only=True
             )
             inside = np.isfinite(dist)
-            # A session solves many times: a ball that already holds a quarter of
-            # the graph will likely escape and grow; take the whole graph at once.
-            if inside.sum() > _SESSION_WHOLE * g.n_nodes:
+            if inside.sum() > _DENSE_WHOLE * g.n_nodes:
                 self.localize = False
         if not self.localize:
             inside = np.ones(g.n_nodes, dtype=bool)
@@ -597,6 +603,14 @@ class TJoinSession:
         init = fb.SolverInitializer(n_total, edges, list(range(n, n_total)))
         self._solver = fb.SolverSerial(init)
         self.builds += 1
+        log.debug(
+            "tjoin session build %d: %d of %d nodes (radius %s), %d odd",
+            self.builds,
+            n,
+            g.n_nodes - 1,
+            self.radius if self.localize else "inf",
+            odd_nodes.size,
+        )
 
     def _solve(self, pattern) -> None:
         try:
@@ -649,6 +663,8 @@ class TJoinSession:
             chosen = np.asarray(self._solver.subgraph(), dtype=np.int64)
             if self._exit[chosen].any():
                 self.radius *= 2.0
+                if self._n > _ESCAPED_WHOLE * g.n_nodes:  # as in min_tjoin
+                    self.localize = False
                 self._solver = None
                 continue
             break
