@@ -833,6 +833,10 @@ _MU_GRID = 4.0
 #: integer weight scale (its solve time grows with the scale; finer costs go
 #: to PyMatching, solve by solve).
 _SESSION_SCALE = 16
+#: Lagrangian ascent: first step factor, and iterations without a rise of the
+#: rounded bound after which a node stops and branches.
+_THETA0 = 2.0
+_PATIENCE = 12
 
 
 @dataclass(frozen=True, eq=False)
@@ -849,18 +853,18 @@ class _Relaxed:
     slack: np.ndarray  # (R,) sum of mu * (o_R - y_e) per region
 
 
-def _lagrange_pairs(problem: StableProblem, g: StripGraph, reg: np.ndarray, in_play: np.ndarray):
+def _lagrange_pairs(
+    problem: StableProblem, g: StripGraph, reg: np.ndarray, in_play: np.ndarray, edge_pos
+):
     """Pairs (region, graph edge) of the valid constraints ``y_e <= o_R``.
 
     A region that is not opened keeps all its edges unsplit, so each of its inner
     edges (and its grid's X edges) may only be used when it is opened. Only the
     regions ``in_play`` take part (free ones whose ``o_R`` an edge carries).
+    ``edge_pos`` gives the graph edge whose use splits each mesh edge (or -1).
     Returns the global pair ids (``R * _PAIRS + slot``) and their graph edges.
     """
     r = problem.n_regions
-    edge_pos = np.full(problem.topology.n_edges, -1, dtype=np.int64)
-    mesh_edge = np.flatnonzero(g.label >= 0)
-    edge_pos[g.label[mesh_edge]] = mesh_edge
     n_inner = len(_INNER_SLOTS)
     pid = np.arange(r * n_inner)
     pe = edge_pos[problem.region_edges[:, _INNER_SLOTS].ravel()]
@@ -965,6 +969,12 @@ class _Search:
         edge_pos = np.full(problem.topology.n_edges, -1, dtype=np.int64)
         mesh_edge = np.flatnonzero(g.label >= 0)
         edge_pos[g.label[mesh_edge]] = mesh_edge
+        if r:
+            # A long edge of a region with an opening edge splits when that edge is
+            # used; it may be another region's inner edge, whose pair it carries.
+            red = np.flatnonzero(self.reduced)
+            edge_pos[re[red, LONG1]] = self.opening[red]
+            edge_pos[re[red, LONG2]] = self.opening[red]
         self.nine = edge_pos[re] if r else np.zeros((0, 9), dtype=np.int64)
         self.long = (
             np.where(self.reduced[:, None], self.opening[:, None], self.nine[:, [LONG1, LONG2]])
@@ -976,21 +986,18 @@ class _Search:
         self.flipped = (root_state != FROZEN) & (cost > 0) & ~self.reduced
         self.lambda_nodes = np.stack([rbase + 8, rbase + 9], axis=1)
         in_play = (root_state == FREE) & ((lam >= 0) | (self.opening >= 0))
-        self.pairs = _lagrange_pairs(problem, g, reg, in_play)
+        self.pairs = _lagrange_pairs(problem, g, reg, in_play, edge_pos)
         self.loops = np.flatnonzero(g.u == g.v)  # an opening edge from X back to X
         self.links = np.flatnonzero(g.u != g.v)
         costs = np.concatenate([[1.0], problem.base.face_costs, cost])
         unit, exact = _integer_scale(costs, float(np.abs(costs).sum()))
         scale = lcm(int(unit), int(_MU_GRID))
         self.session = None
-        if backend == "fusion-blossom" or (backend == "auto" and exact and scale <= _SESSION_SCALE):
-            links = self.links
-            self.session = TJoinCache(
-                dataclasses.replace(
-                    g, u=g.u[links], v=g.v[links], weight=g.weight[links], label=g.label[links]
-                ),
-                scale,
-            )
+        self.use_session = backend == "fusion-blossom" or (
+            backend == "auto" and exact and scale <= _SESSION_SCALE
+        )
+        self.scale = scale
+        self.seed = None  # the first solve, from which the cache starts
 
     def node(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Weights, T, mandatory mesh edges and constant of the relaxation at ``state``."""
@@ -1036,16 +1043,40 @@ class _Search:
         # A loop changes no parity: it belongs in the T-join exactly when it pays.
         loops = self.loops[weight[self.loops] < 0]
         links = self.links
-        if self.session is not None:
+        zero = bool(np.any(weight[links] == 0))
+        if self.use_session and (self.seed is not None or zero):
+            # From the second solve on (most searches end after the first), or for
+            # zero weights (min_tjoin would round them up): one matching solver,
+            # re-solving only what changed since the last solve.
+            if self.session is None:
+                g = self.g
+                self.session = TJoinCache(
+                    dataclasses.replace(
+                        g, u=g.u[links], v=g.v[links], weight=g.weight[links], label=g.label[links]
+                    ),
+                    self.scale,
+                )
+                if self.seed is not None:
+                    self.session.seed(*self.seed)
             try:
                 used = np.flatnonzero(self.session.solve(weight[links], odd))
                 return np.concatenate([links[used], loops])
             except ValueError:
-                self.session = None  # weights off the session's grid: solve afresh
+                self.use_session = False  # weights off the session's grid: solve afresh
+        g = self.g
+        if self.loops.size == 0 and np.all(weight > 0) and np.all(np.isfinite(weight)):
+            # The common first solve: the graph as it is (no copies of a million edges).
+            used, _, _ = min_tjoin(
+                dataclasses.replace(g, weight=weight, odd=odd), backend=self.backend
+            )
+            if self.seed is None:
+                in_join = np.zeros(links.size, dtype=bool)
+                in_join[used] = True
+                self.seed = (weight.copy(), odd.copy(), in_join)
+            return used
         w = weight[links]
         keep = np.flatnonzero(np.isfinite(w))
         neg = keep[w[keep] < 0]
-        g = self.g
         if neg.size:  # taken by default; the matching may drop them at |w|
             ends = np.concatenate([g.u[links[neg]], g.v[links[neg]]])
             odd = odd ^ (np.bincount(ends, minlength=g.n_nodes) % 2 == 1)
@@ -1059,12 +1090,14 @@ class _Search:
             label=g.label[links[keep]],
             odd=odd,
         )
-        # fusion-blossom takes no zero weights here (min_tjoin rounds them up).
+        # min_tjoin rounds zero weights up for fusion-blossom; PyMatching takes them.
         backend = "pymatching" if np.any(wk == 0) else self.backend
         used, _, _ = min_tjoin(sub, backend=backend)
         in_join = np.zeros(links.size, dtype=bool)
         in_join[keep[used]] = True
         in_join[neg] ^= True
+        if self.seed is None:
+            self.seed = (weight[links].copy(), odd.copy(), in_join.copy())
         return np.concatenate([links[in_join], loops])
 
 
@@ -1135,7 +1168,7 @@ def _lagrange(
     on_feasible,
     first: _Relaxed | None = None,
     rounded=float,
-    patience: int = 8,
+    patience: int | None = None,
 ) -> tuple[float, np.ndarray, _Relaxed]:
     """Best Lagrangian bound of a node by projected subgradient steps (Polyak).
 
@@ -1143,12 +1176,16 @@ def _lagrange(
     rules (its ``value`` is a true cost) and returns the updated upper bound.
     ``first``, when given, is the relaxation at ``mu`` already solved;
     ``rounded`` rounds a bound up to the next attainable cost; the steps stop
-    after ``patience`` iterations without a rise of the rounded bound.
-    Returns the best bound, its multipliers and its relaxation.
+    after ``patience`` (default ``_PATIENCE``) iterations without a rise of the
+    rounded bound. Three steps without a rise of the bound halve the step and
+    return to the best multipliers (Held-Karp). Returns the best bound, its
+    multipliers (on the ``_MU_GRID``) and its relaxation.
     """
     best_bound, best_mu, best = -np.inf, mu, None
-    theta = 1.0
+    theta = _THETA0
     last_gain = 0  # iteration of the last rise of the rounded bound
+    last_rise = 0  # iteration of the last rise of the bound (or of the last step cut)
+    mu_cont = mu.astype(float)
     for it in range(iterations):
         if it == 0 and first is not None:
             out = first
@@ -1157,6 +1194,7 @@ def _lagrange(
         if not out.touched.any():
             upper = on_feasible(out)
         if out.bound > best_bound + 1e-9:
+            last_rise = it
             if rounded(out.bound) > rounded(best_bound):
                 last_gain = it
             best_bound, best_mu, best = out.bound, mu, out
@@ -1165,17 +1203,28 @@ def _lagrange(
         )
         if rounded(best_bound) >= upper - 1e-9:
             break
-        if it - last_gain >= patience:
+        if it - last_gain >= (_PATIENCE if patience is None else patience):
             break  # a plateau: branching gains more than further steps
         s = out.subgradient
-        s = np.where((mu <= 0) & (s < 0), 0.0, s)
+        s = np.where((mu_cont <= 0) & (s < 0), 0.0, s)
         norm = float(s @ s)
         if norm == 0:
             break
         gap = upper - out.bound if np.isfinite(upper) else 0.05 * abs(out.bound) + 1.0
-        mu = np.maximum(0.0, np.round((mu + theta * gap / norm * s) * _MU_GRID) / _MU_GRID)
-        if it % 5 == 4:
-            theta *= 0.7
+        # The steps accumulate in continuous multipliers; the relaxation takes them
+        # rounded to the grid (any multipliers give a valid bound), so that steps
+        # shorter than the grid still add up instead of rounding to nothing.
+        mu_cont = np.maximum(0.0, mu_cont + theta * gap / norm * s)
+        mu = np.round(mu_cont * _MU_GRID) / _MU_GRID
+        if it - last_rise >= 3:
+            # Held-Karp: a stall halves the step and goes back to the best multipliers.
+            # (A fixed decay instead left the bound of a 100 x 100 circle front 1%
+            # low, or not, depending on the path: 150 to 1050 nodes for 30 to 50 root
+            # steps; with this, 190 to 234 nodes for 30 to 60 steps.)
+            theta *= 0.5
+            last_rise = it
+            mu_cont = best_mu.astype(float)
+            mu = best_mu
     return best_bound, best_mu, best
 
 

@@ -46,8 +46,10 @@ _AUTO_SCALE = 4
 # fusion-blossom stores weights as 32-bit integers; keep every sum well inside.
 _WEIGHT_BUDGET = 2**29
 
-# Removed edges in a :class:`TJoinSession` weigh this; every finite sum stays below it.
-_SESSION_BIG = 2**28
+# Removed edges in a :class:`TJoinSession` weigh this, and every finite sum of a
+# session's weights stays below it (else the session gives way to min_tjoin):
+# fusion-blossom keeps 8 times the weights in 32-bit integers.
+_SESSION_BIG = 2**24
 # A ball this large (share of the graph) that escapes gives way to the whole graph.
 _ESCAPED_WHOLE = 0.1
 # A first ball covering this share of the graph becomes the whole graph: T this
@@ -661,6 +663,11 @@ class TJoinSession:
             )
             self.solves += 1
             chosen = np.asarray(self._solver.subgraph(), dtype=np.int64)
+            blocked = chosen[group_w[chosen] >= _SESSION_BIG]
+            if blocked.size:
+                # Only removed edges fix T's parity there. The ball is a relaxation of
+                # the whole graph, so (exit or not) no T-join of the others exists.
+                raise _Unmatchable(g.node_face[g.u[self._member[self._start[blocked]]]])
             if self._exit[chosen].any():
                 self.radius *= 2.0
                 if self._n > _ESCAPED_WHOLE * g.n_nodes:  # as in min_tjoin
@@ -668,10 +675,6 @@ class TJoinSession:
                 self._solver = None
                 continue
             break
-        blocked = chosen[group_w[chosen] >= _SESSION_BIG]
-        if blocked.size:
-            # Only removed edges could fix T's parity there.
-            raise _Unmatchable(g.node_face[g.u[self._member[self._start[blocked]]]])
         # The cheapest member of each chosen group (the first of equals).
         m = self._member.size
         is_min = iw == group_w[self._group_of]
@@ -687,9 +690,10 @@ class TJoinCache:
     components (57k on a 110k-face L-shape stable round, the largest with 47k
     of 284k nodes), and a minimum T-join is the union of the components' own.
     A Lagrangian step or a branch changes the weights and T of a few regions
-    only, so only the components holding a change are matched again, each
-    group of them in a :class:`TJoinSession` kept for the next time the same
-    group changes; the others keep their previous T-join.
+    only, so only the components holding a change are matched again: each large
+    one in a :class:`TJoinSession` of its own, kept for the next time it
+    changes, and the small ones together in one matching. The others keep
+    their previous T-join.
 
     Parameters
     ----------
@@ -697,12 +701,12 @@ class TJoinCache:
         The edge set (loops not allowed).
     scale : int
         As for :class:`TJoinSession`.
-    max_sessions : int
-        Sessions kept (the oldest go first).
+    large : int
+        Components with at least this many nodes get a session of their own.
     """
 
-    def __init__(self, g: StripGraph, scale: int, max_sessions: int = 8):
-        self.g, self.q, self.max_sessions = g, int(scale), max_sessions
+    def __init__(self, g: StripGraph, scale: int, large: int = 2000):
+        self.g, self.q, self.large = g, int(scale), large
         inner = g.v != g.boundary_node
         n = g.n_nodes
         _, self.comp = connected_components(
@@ -717,11 +721,19 @@ class TJoinCache:
         self.weight: np.ndarray | None = None
         self.odd: np.ndarray | None = None
         self.used = np.zeros(g.u.size, dtype=bool)
-        self.sessions: dict[int, tuple] = {}  # (components, edges, nodes, session)
-        self._counter = 0
+        self.sessions: dict[int, tuple] = {}  # component -> (edges, nodes, session)
         self.solves = 0
+        self.builds = 0
 
-    def _session(self, changed: np.ndarray, weight: np.ndarray, odd: np.ndarray) -> tuple:
+    def seed(self, weight: np.ndarray, odd: np.ndarray, used: np.ndarray) -> None:
+        """Start from a known minimum T-join ``used`` of ``weight`` and T = ``odd``."""
+        self.weight = weight.copy()
+        self.odd = odd.copy()
+        self.odd[self.g.boundary_node] = False
+        self.used = used.copy()
+
+    def _part(self, changed: np.ndarray, weight: np.ndarray, odd: np.ndarray) -> tuple:
+        """The components ``changed`` (mask) as a session of their own."""
         g = self.g
         edges = np.flatnonzero(changed[self.edge_comp])
         node_in = changed[self.comp]
@@ -739,7 +751,8 @@ class TJoinCache:
             odd=odd[nodes],
             node_face=g.node_face[nodes],
         )
-        return changed, edges, nodes, TJoinSession(sub, self.q)
+        self.builds += 1
+        return edges, nodes, TJoinSession(sub, self.q)
 
     def solve(self, weight: np.ndarray, odd: np.ndarray) -> np.ndarray:
         """A (K,) bool mask of a minimum T-join's edges; as :meth:`TJoinSession.solve`."""
@@ -752,41 +765,28 @@ class TJoinCache:
         else:
             changed[self.edge_comp[weight != self.weight]] = True
             changed[self.comp[np.flatnonzero(odd != self.odd)]] = True
-            changed[self.comp[g.boundary_node]] = False
-        if not changed.any():
-            return self.used.copy()
-        # A session over more components than changed is as exact (the extra ones
-        # are matched again): reuse the newest that covers the change, else grow
-        # the newest one's set, so that repeated steps settle on one session.
-        size = self.size
-        need = int(size[changed].sum())
-        entry = None
-        for key in reversed(list(self.sessions)):
-            covers = self.sessions[key][0]
-            # ... but not one much larger than the change (the first, whole solve).
-            if not (changed & ~covers).any() and size[covers].sum() <= 2 * need + 1000:
-                entry = self.sessions.pop(key)
-                break
-        if entry is None:
-            if self.sessions:
-                newest = self.sessions[next(reversed(self.sessions))][0]
-                grown = changed | newest
-                if size[grown].sum() <= 2 * need + 1000:
-                    changed = grown
-            entry = self._session(changed, weight, odd)
-        _, edges, nodes, session = entry
+        changed[self.comp[g.boundary_node]] = False
+        ids = np.flatnonzero(changed)
+        parts = []
+        for c in ids[self.size[ids] >= self.large].tolist():
+            if c not in self.sessions:
+                one = np.zeros(self.n_comp, dtype=bool)
+                one[c] = True
+                self.sessions[c] = self._part(one, weight, odd)
+            parts.append(self.sessions[c])
+        small = changed & (self.size < self.large)
+        if small.any():
+            parts.append(self._part(small, weight, odd))
         log.debug(
-            "tjoin cache: %d changed nodes, session of %d (%d builds so far)",
-            need,
-            nodes.size,
-            session.builds,
+            "tjoin cache: %d changed components, %d nodes, %d builds so far",
+            ids.size,
+            int(self.size[ids].sum()),
+            self.builds,
         )
-        used = session.solve(weight[edges], odd[nodes])
-        self._counter += 1
-        self.sessions[self._counter] = entry  # newest last
-        while len(self.sessions) > self.max_sessions:
-            self.sessions.pop(next(iter(self.sessions)))
-        self.used[edges] = used
+        # All parts first: a part that cannot be matched leaves the cache as it was.
+        joins = [session.solve(weight[edges], odd[nodes]) for edges, nodes, session in parts]
+        for (edges, _, _), used in zip(parts, joins, strict=True):
+            self.used[edges] = used
         self.weight = weight.copy()
         self.odd = odd
         self.solves += 1

@@ -191,6 +191,17 @@ def test_tjoin_session_and_cache_equal_fresh_tjoins(kind):
         )
         assert np.array_equal((deg % 2 == 1)[:-1], odd[:-1])
     assert seen.min() >= 5, seen  # the cases above really occurred
+    # An odd node cut off by removed edges cannot be matched: a clear error (not a
+    # hang), and the solver is as good as before for the next weights.
+    from fem_adapt.tjoin import _Unmatchable
+
+    weight, odd = g.weight.copy(), g.odd.copy()
+    node = int(np.flatnonzero(odd)[0])
+    weight[(g.u == node) | (g.v == node)] = np.inf
+    with pytest.raises(_Unmatchable):
+        solver.solve(weight, odd)
+    used = solver.solve(g.weight.copy(), g.odd.copy())
+    assert g.weight[used].sum() == pytest.approx(_reference_tjoin(g, g.weight, g.odd))
 
 
 def _airfoil_select(mesh, topo):
