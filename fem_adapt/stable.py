@@ -1283,11 +1283,18 @@ def solve_stable_tjoin(
     on a node or time limit the incumbent is returned with the smallest open
     bound and ``optimal=False``.
 
+    All relaxations of a search share one graph (:class:`_Search`): after the
+    first, only the components of the strip graph that a step or a branch
+    changed are matched again, each large one in a fusion-blossom solver kept
+    for the whole search (:class:`~fem_adapt.tjoin.TJoinCache`).
+
     Parameters
     ----------
     problem : StableProblem
     backend : {"auto", "fusion-blossom", "pymatching"}
-        Matching library of every relaxation (:func:`fem_adapt.tjoin.min_tjoin`).
+        Matching library of every relaxation (:func:`fem_adapt.tjoin.min_tjoin`);
+        ``"auto"`` keeps fusion-blossom solvers for the search when the costs
+        are simple fractions, and solves each relaxation afresh otherwise.
     node_limit, time_limit : int, float
         Stop the search there and return the incumbent with its bound.
     root_iterations, node_iterations : int
