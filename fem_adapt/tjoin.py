@@ -585,6 +585,8 @@ class TJoinSession:
         order = np.argsort(key, kind="stable")
         member = member[order]
         key = key[order]
+        if member.size == 0:  # T is there, edges are not
+            raise _Unmatchable(g.node_face[odd_nodes])
         start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
         k = start.size
         ga, gb = a[member[start]], bb[member[start]]
@@ -602,6 +604,17 @@ class TJoinSession:
         self._group_w = group_w
         edges = list(zip(ga.tolist(), vb.tolist(), group_w.tolist(), strict=True))
         n_total = n + int(free_end.sum())
+        # Components of the ball without its free vertices: one with an odd count
+        # of T and no free vertex cannot be matched (fusion-blossom panics there).
+        inner = ~free_end
+        _, self._comp = connected_components(
+            coo_matrix(
+                (np.ones(int(inner.sum()), dtype=np.int8), (ga[inner], vb[inner])), shape=(n, n)
+            ),
+            directed=False,
+        )
+        self._comp_free = np.zeros(int(self._comp.max(initial=-1)) + 1, dtype=bool)
+        self._comp_free[self._comp[ga[free_end]]] = True
         init = fb.SolverInitializer(n_total, edges, list(range(n, n_total)))
         self._solver = fb.SolverSerial(init)
         self.builds += 1
@@ -615,8 +628,11 @@ class TJoinSession:
         )
 
     def _solve(self, pattern) -> None:
+        self._call(self._solver.solve, pattern)
+
+    def _call(self, method, *args):
         try:
-            self._solver.solve(pattern)
+            return method(*args)
         except (KeyboardInterrupt, SystemExit):  # pragma: no cover
             raise
         except BaseException as exc:  # noqa: BLE001 - pyo3 panics derive from BaseException
@@ -649,20 +665,25 @@ class TJoinSession:
         while True:
             if self._solver is None or not self._inside[odd_nodes].all():
                 self._build(weight, odd)
+            local_odd = self._local[odd_nodes]
+            t_count = np.bincount(self._comp[local_odd], minlength=self._comp_free.size)
+            bad = (t_count % 2 == 1) & ~self._comp_free
+            if bad.any():
+                raise _Unmatchable(g.node_face[odd_nodes[bad[self._comp[local_odd]]]])
             iw = self._integers(weight[self._member])
             group_w = np.minimum.reduceat(iw, self._start)
             changed = np.flatnonzero(group_w != self._group_w)
             self._solver.clear()
             self._solve(
                 fb.SyndromePattern(
-                    defect_vertices=self._local[odd_nodes].tolist(),
+                    defect_vertices=local_odd.tolist(),
                     dynamic_weights=list(
                         zip(changed.tolist(), group_w[changed].tolist(), strict=True)
                     ),
                 )
             )
             self.solves += 1
-            chosen = np.asarray(self._solver.subgraph(), dtype=np.int64)
+            chosen = np.asarray(self._call(self._solver.subgraph), dtype=np.int64)
             blocked = chosen[group_w[chosen] >= _SESSION_BIG]
             if blocked.size:
                 # Only removed edges fix T's parity there. The ball is a relaxation of
