@@ -1619,19 +1619,27 @@ def _lookup(topo: QuadTopology, pairs: np.ndarray) -> np.ndarray:
 def _inverse_bilinear(quad: np.ndarray, pts: np.ndarray, iterations: int = 30) -> np.ndarray:
     """Reference coordinates of points in bilinear quads, Newton's method.
 
-    quad (2, 4, K) corners, pts (2, K) -> (2, K).
+    quad (2, 4, K) corners, pts (2, K) -> (2, K). Points leave the iteration
+    once their step is at round-off (one step for a parallelogram), so the
+    cost follows the few curved cells, not ``iterations`` times all of them.
     """
     ab = np.full(pts.shape, 0.5)
-    q0, q1, q2, q3 = (quad[:, k] for k in range(4))
+    active = np.arange(pts.shape[1])
+    q = quad
+    target = pts
     for _ in range(iterations):
-        a, b = ab
-        f = (q0 * (1 - a) * (1 - b) + q1 * a * (1 - b) + q2 * a * b + q3 * (1 - a) * b) - pts
+        if active.size == 0:
+            break
+        a, b = ab[:, active]
+        q0, q1, q2, q3 = (q[:, k] for k in range(4))
+        f = (q0 * (1 - a) * (1 - b) + q1 * a * (1 - b) + q2 * a * b + q3 * (1 - a) * b) - target
         da = (q1 - q0) * (1 - b) + (q2 - q3) * b
         db = (q3 - q0) * (1 - a) + (q2 - q1) * a
         det = da[0] * db[1] - da[1] * db[0]
-        step_a = (f[0] * db[1] - f[1] * db[0]) / det
-        step_b = (da[0] * f[1] - da[1] * f[0]) / det
-        ab = ab - np.stack([step_a, step_b])
+        step = np.stack([f[0] * db[1] - f[1] * db[0], da[0] * f[1] - da[1] * f[0]]) / det
+        ab[:, active] -= step
+        moving = np.abs(step).max(axis=0) > 1e-14
+        active, q, target = active[moving], q[:, :, moving], target[:, moving]
     return ab
 
 
