@@ -74,13 +74,19 @@ def test_stable_tjoin_equals_milp_over_rounds(kind, size, rounds, seed):
         topo = quad_topology(mesh.p, mesh.t)
         mandatory = rng.random(topo.n_edges) < rng.choice([0.03, 0.08, 0.2])
         mandatory[rng.integers(topo.n_edges)] = True
-        c = float(rng.choice([0.0, 0.5, 1.0, 2.0, 3.0, 10.0, 100.0]))
+        c = float(rng.choice([0.0, 0.3, 0.5, 1.0, 1.7, 2.0, 3.0, 10.0, 100.0]))
         problem = formulate_stable(mesh, mandatory, c=c, history=history, regions=regions)
         fast = solve_stable_tjoin(problem)
         ref = solve_stable_milp(problem)
         assert ref.optimal and fast.optimal
         assert fast.objective == pytest.approx(ref.objective, abs=1e-6)
         assert fast.bound == pytest.approx(fast.objective)
+        # The search without its shared fusion-blossom solvers (PyMatching solves
+        # each relaxation afresh), and with them forced on.
+        other = solve_stable_tjoin(
+            problem, backend=str(rng.choice(["pymatching", "fusion-blossom"]))
+        )
+        assert other.optimal and other.objective == pytest.approx(ref.objective, abs=1e-6)
         # The objective is recomputed from the solution, independently of the solver.
         assert evaluate_stable(problem, fast.split, fast.opened, fast.grid_x)[0] == pytest.approx(
             fast.objective
