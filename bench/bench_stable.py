@@ -3,8 +3,8 @@
 Run ``python bench/bench_stable.py`` (``--quick`` for sizes up to 1e5). Each round
 refines the same fixed region (S re-evaluated on the refined mesh), times a full
 stable round (formulate + solve + apply) and a full simple round on the same mesh
-side by side, and, up to 2e4 quads, the stable MIP on the same problem. Writes
-``bench/RESULTS_stable.md``.
+side by side (alternating, twice when under 10 s, the minimum kept), and, up to
+2e4 quads, the stable MIP on the same problem. Writes ``bench/RESULTS_stable.md``.
 """
 
 from __future__ import annotations
@@ -40,21 +40,32 @@ def run(name, n, select, rounds, c, milp_limit, rows):
     mesh = grid(n, n)
     history, regions = None, None
     for k in range(1, rounds + 1):
-        t0 = time.perf_counter()
-        topo = quad_topology(mesh.p, mesh.t)
-        split = select(topo)
-        problem = formulate_stable(topo, split, c=c, history=history, regions=regions)
-        t1 = time.perf_counter()
-        sol = solve_stable_tjoin(problem, time_limit=60.0)
-        t2 = time.perf_counter()
-        out = apply_stable(mesh, sol, history=history)
-        t3 = time.perf_counter()
-        # A simple round of the same mesh and S, timed the same way.
-        s0 = time.perf_counter()
-        topo_s = quad_topology(mesh.p, mesh.t)
-        simple = solve(formulate(topo_s, select(topo_s), c=c), "tjoin")
-        apply_refinement(mesh, simple, history=history)
-        s1 = time.perf_counter()
+        stable_s, solve_s, simple_s = [], [], []
+        # Stable and simple rounds alternate, twice when they are quick, and the
+        # minimum of each is kept: on this VM the first large allocations of a
+        # round page-fault (the same quad_topology call takes 2.0 s, then 0.7 s
+        # at 1e6 faces), which would otherwise fall on whichever runs first.
+        for _ in range(2):
+            t0 = time.perf_counter()
+            topo = quad_topology(mesh.p, mesh.t)
+            split = select(topo)
+            problem = formulate_stable(topo, split, c=c, history=history, regions=regions)
+            t1 = time.perf_counter()
+            sol = solve_stable_tjoin(problem, time_limit=60.0)
+            t2 = time.perf_counter()
+            out = apply_stable(mesh, sol, history=history)
+            t3 = time.perf_counter()
+            # A simple round of the same mesh and S, timed the same way.
+            s0 = time.perf_counter()
+            topo_s = quad_topology(mesh.p, mesh.t)
+            simple = solve(formulate(topo_s, select(topo_s), c=c), "tjoin")
+            apply_refinement(mesh, simple, history=history)
+            s1 = time.perf_counter()
+            stable_s.append(t3 - t0)
+            solve_s.append(t2 - t1)
+            simple_s.append(s1 - s0)
+            if t3 - t0 > 10.0:
+                break
         row = {
             "case": name,
             "round": k,
@@ -65,10 +76,10 @@ def run(name, n, select, rounds, c, milp_limit, rows):
             "root_bound": sol.info.get("root_bound", float("nan")),
             "optimal": sol.optimal,
             "gap": sol.gap,
-            "stable_s": t3 - t0,
-            "solve_s": t2 - t1,
-            "simple_s": s1 - s0,
-            "ratio": (t3 - t0) / (s1 - s0),
+            "stable_s": min(stable_s),
+            "solve_s": min(solve_s),
+            "simple_s": min(simple_s),
+            "ratio": min(stable_s) / min(simple_s),
             "objective": sol.objective,
             "faces_out": out.mesh.t.shape[1],
             "y": sol.n_y,
@@ -131,7 +142,9 @@ def main(argv=None) -> int:
         f"{platform.python_version()}, {time.strftime('%Y-%m-%d')}. c = 1. 'segment': the "
         "bottom boundary edges with 0.3 < x < 0.6, re-evaluated each round; 'circle rim': "
         "the edges crossing a fixed circle. Stable and simple rounds run on the same mesh "
-        "one after the other; the MIP (HiGHS, gap 0, "
+        "in turn, twice when the stable round takes under 10 s, and the minimum of each "
+        "is kept (the first large allocations of a round page-fault on this VM); "
+        "the MIP (HiGHS, gap 0, "
         f"{args.milp_limit:.0f} s limit) solves the same stable problem up to 2e4 quads.\n\n"
         + table
         + "\n"
