@@ -45,7 +45,7 @@ from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError,
 from .formulation import RefinementProblem, formulate, indicators
 from .milp import RowBuilder
 from .stripgraph import TURN, StripGraph
-from .tjoin import TJoinCache, _integer_scale, _Unmatchable, min_tjoin
+from .tjoin import TJoinCache, _integer_scale, _Unmatchable, fresh_tjoin, min_tjoin
 from .topology import QuadTopology, sub_topology
 
 __all__ = [
@@ -1075,26 +1075,13 @@ class _Search:
                 self.seed = (weight.copy(), odd.copy(), in_join)
             return used
         w = weight[links]
-        keep = np.flatnonzero(np.isfinite(w))
-        neg = keep[w[keep] < 0]
+        neg = np.flatnonzero(w < 0)
+        flipped = odd
         if neg.size:  # taken by default; the matching may drop them at |w|
             ends = np.concatenate([g.u[links[neg]], g.v[links[neg]]])
-            odd = odd ^ (np.bincount(ends, minlength=g.n_nodes) % 2 == 1)
-            odd[g.boundary_node] = False
-        wk = np.abs(w[keep])
-        sub = dataclasses.replace(
-            g,
-            u=g.u[links[keep]],
-            v=g.v[links[keep]],
-            weight=wk,
-            label=g.label[links[keep]],
-            odd=odd,
-        )
-        # min_tjoin rounds zero weights up for fusion-blossom; PyMatching takes them.
-        backend = "pymatching" if np.any(wk == 0) else self.backend
-        used, _, _ = min_tjoin(sub, backend=backend)
-        in_join = np.zeros(links.size, dtype=bool)
-        in_join[keep[used]] = True
+            flipped = odd ^ (np.bincount(ends, minlength=g.n_nodes) % 2 == 1)
+        links_g = dataclasses.replace(g, u=g.u[links], v=g.v[links], label=g.label[links])
+        in_join = fresh_tjoin(links_g, np.abs(w), flipped, self.backend)
         in_join[neg] ^= True
         if self.seed is None:
             self.seed = (weight[links].copy(), odd.copy(), in_join.copy())

@@ -488,6 +488,36 @@ def min_tjoin(
     return np.flatnonzero(joined), dual + forced_weight, info
 
 
+class _FusionPanic(Exception):
+    """fusion-blossom panicked (a Rust panic surfaces as a BaseException)."""
+
+
+def fresh_tjoin(g: StripGraph, weight: np.ndarray, odd: np.ndarray, backend: str = "auto"):
+    """A minimum T-join of ``g``'s edges for ``weight >= 0`` (``inf``: absent) and T = ``odd``.
+
+    One :func:`min_tjoin` on a graph built for this solve; zero weights go to
+    PyMatching (fusion-blossom takes none). Returns a (K,) bool mask.
+    """
+    keep = np.flatnonzero(np.isfinite(weight))
+    w = weight[keep]
+    odd = odd.copy()
+    odd[g.boundary_node] = False
+    sub = StripGraph(
+        n_nodes=g.n_nodes,
+        u=g.u[keep],
+        v=g.v[keep],
+        weight=w,
+        label=g.label[keep],
+        face=g.face,
+        odd=odd,
+        node_face=g.node_face,
+    )
+    used, _, _ = min_tjoin(sub, backend="pymatching" if np.any(w == 0) else backend)
+    mask = np.zeros(g.u.size, dtype=bool)
+    mask[keep[used]] = True
+    return mask
+
+
 class TJoinSession:
     """Minimum T-joins of one strip graph's edge set under changing weights and T.
 
@@ -530,6 +560,7 @@ class TJoinSession:
         self._solver = None
         self.builds = 0
         self.solves = 0
+        self.fallbacks = 0
 
     def _integers(self, weight: np.ndarray) -> np.ndarray:
         """fusion-blossom weights (even integers) of ``|weight|``; removed edges get BIG."""
@@ -636,9 +667,8 @@ class TJoinSession:
         except (KeyboardInterrupt, SystemExit):  # pragma: no cover
             raise
         except BaseException as exc:  # noqa: BLE001 - pyo3 panics derive from BaseException
-            # An odd component without a free node panics; min_tjoin names its faces.
             self._solver = None
-            raise ValueError(f"fusion-blossom failed: {exc}") from None
+            raise _FusionPanic(str(exc)) from None
 
     def solve(self, weight: np.ndarray, odd: np.ndarray) -> np.ndarray:
         """Edges of a minimum T-join for ``weight`` (one per edge of ``g``) and T = ``odd``.
@@ -674,16 +704,22 @@ class TJoinSession:
             group_w = np.minimum.reduceat(iw, self._start)
             changed = np.flatnonzero(group_w != self._group_w)
             self._solver.clear()
-            self._solve(
-                fb.SyndromePattern(
-                    defect_vertices=local_odd.tolist(),
-                    dynamic_weights=list(
-                        zip(changed.tolist(), group_w[changed].tolist(), strict=True)
-                    ),
+            try:
+                self._solve(
+                    fb.SyndromePattern(
+                        defect_vertices=local_odd.tolist(),
+                        dynamic_weights=list(
+                            zip(changed.tolist(), group_w[changed].tolist(), strict=True)
+                        ),
+                    )
                 )
-            )
+                chosen = np.asarray(self._call(self._solver.subgraph), dtype=np.int64)
+            except _FusionPanic:
+                # fusion-blossom 0.2 panics on some zero weights ("entered unreachable
+                # code"): this solve goes to PyMatching, the next builds afresh.
+                self.fallbacks += 1
+                return fresh_tjoin(g, weight, odd) ^ neg
             self.solves += 1
-            chosen = np.asarray(self._call(self._solver.subgraph), dtype=np.int64)
             blocked = chosen[group_w[chosen] >= _SESSION_BIG]
             if blocked.size:
                 # Only removed edges fix T's parity there. The ball is a relaxation of

@@ -6,7 +6,7 @@ import itertools
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from fem_adapt.stripgraph import StripGraph
@@ -44,8 +44,20 @@ def graphs(draw):
     return n + 1, u, v, steps
 
 
+# fusion-blossom 0.2 panics here ("entered unreachable code", zero weights): the
+# session must fall back to PyMatching for the solve.
+_PANIC = (
+    6,
+    np.array([0, 0, 0, 0, 0, 0, 0, 0, 0, 4]),
+    np.array([5, 5, 5, 5, 5, 1, 2, 3, 5, 0]),
+    [(np.array([-1.5] * 8 + [0.0, 0.0]), np.zeros(6, dtype=bool))],
+)
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
 @given(graphs(), st.sampled_from(["session", "whole", "cache"]))
+@example(_PANIC, "session")
+@example(_PANIC, "cache")
 def test_session_and_cache_equal_brute_force(graph, kind):
     """Parallel, boundary, negative, zero and removed edges, over several solves."""
     n_nodes, u, v, steps = graph
