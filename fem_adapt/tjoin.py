@@ -538,6 +538,8 @@ class TJoinSession:
     * The matching runs on a ball around T with an ``Omega`` exit as
       :func:`min_tjoin` does; a T outside the ball or a used exit rebuilds the
       session on a ball twice as wide.
+    * fusion-blossom 0.2 panics on some graphs with zero weights; such a solve
+      goes to PyMatching (:func:`fresh_tjoin`) and the next one builds afresh.
 
     Parameters
     ----------
@@ -563,13 +565,13 @@ class TJoinSession:
         self.fallbacks = 0
 
     def _integers(self, weight: np.ndarray) -> np.ndarray:
-        """fusion-blossom weights (even integers) of ``|weight|``; removed edges get BIG."""
+        """fusion-blossom weights (even integers) of ``weight >= 0``; removed edges get BIG."""
         w = 2.0 * self.q * weight
         finite = np.isfinite(w)
         wf = np.where(finite, w, 0.0)
         iw = np.rint(wf)
         if np.any(np.abs(iw - wf) > 1e-6):
-            raise ValueError("weights must be positive multiples of 1 / scale")
+            raise ValueError("weights must be multiples of 1 / scale")
         if float(iw.sum()) >= _SESSION_BIG:
             raise ValueError("weights too large for fusion-blossom's 32-bit sums")
         return np.where(finite, iw, _SESSION_BIG).astype(np.int64)
