@@ -58,20 +58,30 @@ class RefinementSolution:
     @property
     def gap(self) -> float:
         """Relative gap ``(objective - bound) / max(|objective|, 1)``."""
-        return (self.objective - self.bound) / max(abs(self.objective), 1.0)
+        return relative_gap(self.objective, self.bound)
 
     def summary(self) -> dict:
         """Plain numbers for logs and JSON."""
-        return {
-            "solver": self.solver,
-            "splits": self.n_splits,
-            "y": self.n_y,
-            "objective": self.objective,
-            "bound": self.bound,
-            "gap": self.gap,
-            "optimal": self.optimal,
-            "seconds": self.seconds,
-        }
+        return solution_summary(self)
+
+
+def relative_gap(objective: float, bound: float) -> float:
+    """``(objective - bound) / max(|objective|, 1)``, as solutions report it."""
+    return (objective - bound) / max(abs(objective), 1.0)
+
+
+def solution_summary(solution) -> dict:
+    """The plain numbers every solution object reports (solver, splits, y, ...)."""
+    return {
+        "solver": solution.solver,
+        "splits": solution.n_splits,
+        "y": solution.n_y,
+        "objective": solution.objective,
+        "bound": solution.bound,
+        "gap": solution.gap,
+        "optimal": solution.optimal,
+        "seconds": solution.seconds,
+    }
 
 
 def make_solution(

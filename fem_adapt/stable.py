@@ -44,6 +44,7 @@ from scipy.optimize import Bounds, milp
 from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError, _preview
 from .formulation import RefinementProblem, formulate, indicators
 from .milp import RowBuilder
+from .solution import relative_gap, solution_summary
 from .stripgraph import TURN, StripGraph
 from .tjoin import TJoinCache, _integer_scale, _Unmatchable, fresh_tjoin, min_tjoin
 from .topology import QuadTopology, sub_topology
@@ -432,18 +433,11 @@ class StableSolution:
 
     @property
     def gap(self) -> float:
-        return (self.objective - self.bound) / max(abs(self.objective), 1.0)
+        return relative_gap(self.objective, self.bound)
 
     def summary(self) -> dict:
         return {
-            "solver": self.solver,
-            "splits": self.n_splits,
-            "y": self.n_y,
-            "objective": self.objective,
-            "bound": self.bound,
-            "gap": self.gap,
-            "optimal": self.optimal,
-            "seconds": self.seconds,
+            **solution_summary(self),
             "nodes": self.nodes,
             "opened": int(self.opened.sum()),
             "regions": int(self.opened.size),
