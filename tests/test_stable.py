@@ -97,13 +97,18 @@ def test_stable_tjoin_equals_milp_over_rounds(kind, size, rounds, seed):
         mesh, history, regions = out.mesh, out.history, out.regions
 
 
-def _circle_front_problem(n: int, c: float, rounds: int):
-    """Round ``rounds`` of edges crossing a fixed circle: a dense front of y-regions."""
+def _circle_front_problem(n: int, c: float, rounds: int, last=None):
+    """Round ``rounds`` of edges crossing a fixed circle: a dense front of y-regions.
+
+    ``last(topo)``, when given, is S of the final round instead of the circle.
+    """
     mesh, history, regions = grid(n, n), None, None
     for k in range(rounds):
         topo = quad_topology(mesh.p, mesh.t)
         inside = np.hypot(topo.p[0] - 0.37, topo.p[1] - 0.41) < 0.2
         split = inside[topo.edges[0]] != inside[topo.edges[1]]
+        if last is not None and k == rounds - 1:
+            split = last(topo)
         problem = formulate_stable(topo, split, c=c, history=history, regions=regions)
         if k == rounds - 1:
             return problem
@@ -461,3 +466,51 @@ def test_stable_round_on_mesh_report():
     rep = mesh_report(out2.mesh)
     assert rep.faces == out2.mesh.t.shape[1]
     assert rep.min_angle_deg > 20
+
+
+def _bottom_segment(topo):
+    mid = topo.p[:, topo.edges].mean(axis=1)
+    return topo.boundary & (mid[1] < 1e-12) & (mid[0] > 0.3) & (mid[0] < 0.6)
+
+
+@pytest.mark.parametrize("c", [1.0, 3.0])
+@pytest.mark.parametrize("n, last", [(12, None), (20, None), (28, _bottom_segment)])
+def test_search_nodes_equal_their_own_graphs(c, n, last):
+    """Each branch-and-bound node's relaxation, made from the root graph (frozen
+    edges removed, opened long edges mandatory, opening edges for lambda pairs),
+    has the value of a T-join on the graph built for that node's state alone."""
+    from fem_adapt.stable import FREE, FROZEN, OPEN, _propagate, _relaxation, _Search, _stable_graph
+    from fem_adapt.tjoin import _Unmatchable, min_tjoin
+
+    problem = _circle_front_problem(n, c, 3, last)
+    root = _propagate(problem, problem.state)
+    search = _Search(problem, root, "auto")
+    assert search.reduced.any() and (search.opening >= 0).any()
+    rng = np.random.default_rng(11)
+    free = np.flatnonzero(root == FREE)
+    # Free regions that keep their lambda pair (a long edge shared with another).
+    kept = np.flatnonzero((root == FREE) & ~search.reduced)
+    if (n, c) == (28, 1.0):
+        assert kept.size  # this instance has some, free to freeze far from S
+    checked = 0
+    for _ in range(200):
+        state = root.copy()
+        pick = rng.choice(free, size=int(rng.integers(1, 5)), replace=False)
+        if kept.size and rng.random() < 0.5:
+            pick = np.union1d(pick, rng.choice(kept, size=1))
+        state[pick] = rng.choice([FROZEN, OPEN], size=pick.size)
+        state = _propagate(problem, state)
+        if state is None:
+            continue
+        g, _, constant = _stable_graph(problem, state)
+        try:
+            _, value, _ = min_tjoin(g, backend="pymatching")
+        except _Unmatchable:
+            with pytest.raises(_Unmatchable):
+                _relaxation(search, state)
+            continue
+        out = _relaxation(search, state)
+        assert out.value == pytest.approx(value + constant)
+        assert out.bound == pytest.approx(out.value)  # no multipliers
+        checked += 1
+    assert checked >= 20
