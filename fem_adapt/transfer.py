@@ -155,7 +155,7 @@ def _pull_back(corners: np.ndarray, target: np.ndarray, xi: np.ndarray) -> np.nd
     xi = xi.copy()
     # Most points sit exactly where the template puts them: iterate on the rest only.
     a, b = xi
-    x = sum(corners[:, j] * wj for j, wj in enumerate(_bilinear_weights(a, b)))
+    x = np.einsum("djn,jn->dn", corners, np.stack(_bilinear_weights(a, b)))
     active = np.flatnonzero(np.abs(target - x).max(axis=0) > 1e-15 * scale)
     for _ in range(8):
         if active.size == 0:
@@ -271,8 +271,12 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     # Template coordinates give the parent reference point directly; Newton on the
     # parent's bilinear map then moves it to the DOF's actual position, which
     # differs when vertices were placed through a non-affine original cell.
-    xp = sum(local[:, j, child] * w[j] for j in range(4))  # (2, N_new)
-    target = sum(mesh_new.p[:, mesh_new.t[j, child]] * w[j] for j in range(4))
+    # One gather of whole per-child rows each (not four strided ones per corner).
+    wt = np.stack(w, axis=1)  # (N_new, 4)
+    rows = np.ascontiguousarray(np.asarray(local).transpose(2, 0, 1))  # (M', 2, 4)
+    xp = np.einsum("ndj,nj->dn", rows[child], wt)  # (2, N_new)
+    corner_pts = mesh_new.p[:, mesh_new.t[:, child]]  # (2, 4, N_new)
+    target = np.einsum("djn,nj->dn", corner_pts, wt)
     cell = parent[child]
     # Corners per old cell first, then per point: ``cell`` is sorted, so this streams.
     corners_old = mesh_old.p[:, mesh_old.t]  # (2, 4, M)
