@@ -48,6 +48,7 @@ from .solution import relative_gap, solution_summary
 from .stripgraph import TURN, StripGraph
 from .tjoin import TJoinCache, _integer_scale, _Unmatchable, fresh_tjoin, min_tjoin
 from .topology import QuadTopology, sub_topology
+from .transfer import _pull_back
 
 __all__ = [
     "YRegions",
@@ -1597,33 +1598,6 @@ def _lookup(topo: QuadTopology, pairs: np.ndarray) -> np.ndarray:
     return np.where(all_keys[idx] == keys, idx, -1)
 
 
-def _inverse_bilinear(quad: np.ndarray, pts: np.ndarray, iterations: int = 30) -> np.ndarray:
-    """Reference coordinates of points in bilinear quads, Newton's method.
-
-    quad (2, 4, K) corners, pts (2, K) -> (2, K). Points leave the iteration
-    once their step is at round-off (one step for a parallelogram), so the
-    cost follows the few curved cells, not ``iterations`` times all of them.
-    """
-    ab = np.full(pts.shape, 0.5)
-    active = np.arange(pts.shape[1])
-    q = quad
-    target = pts
-    for _ in range(iterations):
-        if active.size == 0:
-            break
-        a, b = ab[:, active]
-        q0, q1, q2, q3 = (q[:, k] for k in range(4))
-        f = (q0 * (1 - a) * (1 - b) + q1 * a * (1 - b) + q2 * a * b + q3 * (1 - a) * b) - target
-        da = (q1 - q0) * (1 - b) + (q2 - q3) * b
-        db = (q3 - q0) * (1 - a) + (q2 - q1) * a
-        det = da[0] * db[1] - da[1] * db[0]
-        step = np.stack([f[0] * db[1] - f[1] * db[0], da[0] * f[1] - da[1] * f[0]]) / det
-        ab[:, active] -= step
-        moving = np.abs(step).max(axis=0) > 1e-14
-        active, q, target = active[moving], q[:, :, moving], target[:, moving]
-    return ab
-
-
 def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefinedMesh:
     """Refine with a stable solution: open regions become their parent's 2 x 2 grid.
 
@@ -1757,10 +1731,9 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
         child_param = out2.history.param  # (2, 4, K)
         par_param = hist.param[:, :, parent[m1:]]  # (2, 4, K)
         k = child_param.shape[2]
+        points = child_param.transpose(0, 2, 1).reshape(2, -1)
         loc2 = (
-            _inverse_bilinear(
-                np.repeat(par_param, 4, axis=2), child_param.transpose(0, 2, 1).reshape(2, -1)
-            )
+            _pull_back(np.repeat(par_param, 4, axis=2), points, np.full(points.shape, 0.5), 30)
             .reshape(2, k, 4)
             .transpose(0, 2, 1)
         )

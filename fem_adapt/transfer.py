@@ -145,11 +145,15 @@ def _bilinear_map(corners: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.n
     return x, jac
 
 
-def _pull_back(corners: np.ndarray, target: np.ndarray, xi: np.ndarray) -> np.ndarray:
+def _pull_back(
+    corners: np.ndarray, target: np.ndarray, xi: np.ndarray, iterations: int = 8
+) -> np.ndarray:
     """Solve ``F(xi) = target`` for the bilinear maps ``F`` of ``corners`` by Newton from ``xi``.
 
-    The start is the template location, exact for affine cells and within
-    round-off of the answer otherwise, so a few steps converge quadratically.
+    corners (2, 4, N), target (2, N), xi (2, N) -> (2, N). Only points whose
+    residual is above round-off are iterated. From the template location (the
+    transfer's start: exact for affine cells, within round-off otherwise) a few
+    steps converge quadratically; from the cell centre give more ``iterations``.
     """
     scale = float(np.abs(target).max(initial=1.0))
     xi = xi.copy()
@@ -157,7 +161,7 @@ def _pull_back(corners: np.ndarray, target: np.ndarray, xi: np.ndarray) -> np.nd
     a, b = xi
     x = np.einsum("djn,jn->dn", corners, np.stack(_bilinear_weights(a, b)))
     active = np.flatnonzero(np.abs(target - x).max(axis=0) > 1e-15 * scale)
-    for _ in range(8):
+    for _ in range(iterations):
         if active.size == 0:
             break
         x, jac = _bilinear_map(corners[:, :, active], xi[:, active])
