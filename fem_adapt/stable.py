@@ -875,6 +875,22 @@ def _lagrange_pairs(
     return ids, edges
 
 
+def _edge_positions(g: StripGraph, n_edges: int) -> np.ndarray:
+    """The graph edge of each mesh edge (``label``), -1 where it has none."""
+    edge_pos = np.full(n_edges, -1, dtype=np.int64)
+    mesh_edge = np.flatnonzero(g.label >= 0)
+    edge_pos[g.label[mesh_edge]] = mesh_edge
+    return edge_pos
+
+
+def _lambda_edges(g: StripGraph, reg: np.ndarray, r: int) -> np.ndarray:
+    """Each region's lambda edge in ``g``, -1 where it has none."""
+    lam = np.full(r, -1, dtype=np.int64)
+    le = np.flatnonzero(g.label == LABEL_LAMBDA)
+    lam[reg[le]] = le
+    return lam
+
+
 class _Search:
     """The relaxation graph of one branch and bound, and each node's changes to it.
 
@@ -906,13 +922,13 @@ class _Search:
         re = problem.region_edges
         rbase = _graph_base(problem)["rbase"]
         cost = problem.region_cost
-        edge_pos = np.full(problem.topology.n_edges, -1, dtype=np.int64)
-        mesh_edge = np.flatnonzero(g.label >= 0)
-        edge_pos[g.label[mesh_edge]] = mesh_edge
-        lam = np.full(r, -1, dtype=np.int64)
-        le = np.flatnonzero(g.label == LABEL_LAMBDA)
-        lam[reg[le]] = le
-        long_pos = edge_pos[re[:, [LONG1, LONG2]]] if r else np.zeros((0, 2), dtype=np.int64)
+        n_edges = problem.topology.n_edges
+        lam = _lambda_edges(g, reg, r)
+        long_pos = (
+            _edge_positions(g, n_edges)[re[:, [LONG1, LONG2]]]
+            if r
+            else np.zeros((0, 2), dtype=np.int64)
+        )
         odd = g.odd.copy()
         self.opening = np.full(r, -1, dtype=np.int64)
         if r:
@@ -955,15 +971,11 @@ class _Search:
             )
             reg = np.concatenate([reg[keep], red])
             self.reduced = ok
-            lam = np.full(r, -1, dtype=np.int64)
-            le = np.flatnonzero(g.label == LABEL_LAMBDA)
-            lam[reg[le]] = le
+            lam = _lambda_edges(g, reg, r)
         else:
             self.reduced = np.zeros(0, dtype=bool)
         self.g, self.reg, self.lam = g, reg, lam
-        edge_pos = np.full(problem.topology.n_edges, -1, dtype=np.int64)
-        mesh_edge = np.flatnonzero(g.label >= 0)
-        edge_pos[g.label[mesh_edge]] = mesh_edge
+        edge_pos = _edge_positions(g, n_edges)
         if r:
             # A long edge of a region with an opening edge splits when that edge is
             # used; it may be another region's inner edge, whose pair it carries.
@@ -984,6 +996,14 @@ class _Search:
         self.pairs = _lagrange_pairs(problem, g, reg, in_play, edge_pos)
         self.loops = np.flatnonzero(g.u == g.v)  # an opening edge from X back to X
         self.links = np.flatnonzero(g.u != g.v)
+        # The graph without loops, which the matchings take (the same object when
+        # there are none).
+        links = self.links
+        self.link_graph = (
+            g
+            if self.loops.size == 0
+            else dataclasses.replace(g, u=g.u[links], v=g.v[links], label=g.label[links])
+        )
         costs = np.concatenate([[1.0], problem.base.face_costs, cost])
         unit, exact = _integer_scale(costs, float(np.abs(costs).sum()))
         scale = lcm(int(unit), int(_MU_GRID))
@@ -1038,48 +1058,40 @@ class _Search:
         # A loop changes no parity: it belongs in the T-join exactly when it pays.
         loops = self.loops[weight[self.loops] < 0]
         links = self.links
-        zero = bool(np.any(weight[links] == 0))
-        if self.use_session and (self.seed is not None or zero):
+        w = weight if self.loops.size == 0 else weight[links]
+        if self.use_session and (self.seed is not None or np.any(w == 0)):
             # From the second solve on (most searches end after the first), or for
             # zero weights (min_tjoin would round them up): one matching solver,
             # re-solving only what changed since the last solve.
             if self.session is None:
-                g = self.g
                 self.session = TJoinCache(
-                    dataclasses.replace(
-                        g, u=g.u[links], v=g.v[links], weight=g.weight[links], label=g.label[links]
-                    ),
-                    self.scale,
+                    dataclasses.replace(self.link_graph, weight=self.g.weight[links]), self.scale
                 )
                 if self.seed is not None:
                     self.session.seed(*self.seed)
             try:
-                used = np.flatnonzero(self.session.solve(weight[links], odd))
+                used = np.flatnonzero(self.session.solve(w, odd))
                 return np.concatenate([links[used], loops])
             except ValueError:
                 self.use_session = False  # weights off the session's grid: solve afresh
-        g = self.g
-        if self.loops.size == 0 and np.all(weight > 0) and np.all(np.isfinite(weight)):
+        g = self.link_graph
+        if self.loops.size == 0 and np.all(w > 0) and np.all(np.isfinite(w)):
             # The common first solve: the graph as it is (no copies of a million edges).
-            used, _, _ = min_tjoin(
-                dataclasses.replace(g, weight=weight, odd=odd), backend=self.backend
-            )
+            used, _, _ = min_tjoin(dataclasses.replace(g, weight=w, odd=odd), backend=self.backend)
             if self.seed is None:
                 in_join = np.zeros(links.size, dtype=bool)
                 in_join[used] = True
-                self.seed = (weight.copy(), odd.copy(), in_join)
+                self.seed = (w.copy(), odd.copy(), in_join)
             return used
-        w = weight[links]
         neg = np.flatnonzero(w < 0)
         flipped = odd
         if neg.size:  # taken by default; the matching may drop them at |w|
-            ends = np.concatenate([g.u[links[neg]], g.v[links[neg]]])
+            ends = np.concatenate([g.u[neg], g.v[neg]])
             flipped = odd ^ (np.bincount(ends, minlength=g.n_nodes) % 2 == 1)
-        links_g = dataclasses.replace(g, u=g.u[links], v=g.v[links], label=g.label[links])
-        in_join = fresh_tjoin(links_g, np.abs(w), flipped, self.backend)
+        in_join = fresh_tjoin(g, np.abs(w), flipped, self.backend)
         in_join[neg] ^= True
         if self.seed is None:
-            self.seed = (weight[links].copy(), odd.copy(), in_join.copy())
+            self.seed = (w.copy(), odd.copy(), in_join.copy())
         return np.concatenate([links[in_join], loops])
 
 
