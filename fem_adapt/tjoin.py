@@ -307,21 +307,28 @@ class _Subgraph:
 
     def unmatchable(self, odd_local: np.ndarray) -> np.ndarray:
         """Odd nodes in components with odd |T| and no free node (cannot be matched)."""
-        n = self.n
-        inner = (self.a < n) & (self.b < n)
-        graph = coo_matrix(
-            (np.ones(inner.sum(), dtype=np.int8), (self.a[inner], self.b[inner])), shape=(n, n)
-        )
-        n_comp, comp = connected_components(graph, directed=False)
-        free = np.zeros(n_comp, dtype=bool)
-        touching = self.a[~inner]
-        free[comp[touching]] = True
-        t_count = np.bincount(comp[odd_local], minlength=n_comp)
-        bad = (t_count % 2 == 1) & ~free
-        if not bad.any():
-            return np.empty(0, dtype=np.int64)
-        nodes = odd_local[bad[comp[odd_local]]]
-        return self.nodes[nodes]
+        comp, has_free = _free_components(self.n, self.a, self.b)
+        return self.nodes[_unmatched(comp, has_free, odd_local)]
+
+
+def _free_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Components of nodes ``0..n-1`` under the edges ``(a, b)`` with ``b < n``, and
+    whether each touches an edge to a free vertex (``b >= n``; ``a`` is always < n)."""
+    inner = b < n
+    _, comp = connected_components(
+        coo_matrix((np.ones(int(inner.sum()), dtype=np.int8), (a[inner], b[inner])), shape=(n, n)),
+        directed=False,
+    )
+    has_free = np.zeros(int(comp.max(initial=-1)) + 1, dtype=bool)
+    has_free[comp[a[~inner]]] = True
+    return comp, has_free
+
+
+def _unmatched(comp: np.ndarray, has_free: np.ndarray, odd_local: np.ndarray) -> np.ndarray:
+    """The odd nodes of components with an odd count of them and no free vertex."""
+    t_count = np.bincount(comp[odd_local], minlength=has_free.size)
+    bad = (t_count % 2 == 1) & ~has_free
+    return odd_local[bad[comp[odd_local]]]
 
 
 def _match_fusion(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np.ndarray, float]:
@@ -639,15 +646,7 @@ class TJoinSession:
         n_total = n + int(free_end.sum())
         # Components of the ball without its free vertices: one with an odd count
         # of T and no free vertex cannot be matched (fusion-blossom panics there).
-        inner = ~free_end
-        _, self._comp = connected_components(
-            coo_matrix(
-                (np.ones(int(inner.sum()), dtype=np.int8), (ga[inner], vb[inner])), shape=(n, n)
-            ),
-            directed=False,
-        )
-        self._comp_free = np.zeros(int(self._comp.max(initial=-1)) + 1, dtype=bool)
-        self._comp_free[self._comp[ga[free_end]]] = True
+        self._comp, self._comp_free = _free_components(n, ga, vb)
         init = fb.SolverInitializer(n_total, edges, list(range(n, n_total)))
         self._solver = fb.SolverSerial(init)
         self.builds += 1
@@ -659,9 +658,6 @@ class TJoinSession:
             self.radius if self.localize else "inf",
             odd_nodes.size,
         )
-
-    def _solve(self, pattern) -> None:
-        self._call(self._solver.solve, pattern)
 
     def _call(self, method, *args):
         try:
@@ -698,22 +694,22 @@ class TJoinSession:
             if self._solver is None or not self._inside[odd_nodes].all():
                 self._build(weight, odd)
             local_odd = self._local[odd_nodes]
-            t_count = np.bincount(self._comp[local_odd], minlength=self._comp_free.size)
-            bad = (t_count % 2 == 1) & ~self._comp_free
-            if bad.any():
-                raise _Unmatchable(g.node_face[odd_nodes[bad[self._comp[local_odd]]]])
+            bad = _unmatched(self._comp, self._comp_free, local_odd)
+            if bad.size:
+                raise _Unmatchable(g.node_face[self._nodes[bad]])
             iw = self._integers(weight[self._member])
             group_w = np.minimum.reduceat(iw, self._start)
             changed = np.flatnonzero(group_w != self._group_w)
             self._solver.clear()
             try:
-                self._solve(
+                self._call(
+                    self._solver.solve,
                     fb.SyndromePattern(
                         defect_vertices=local_odd.tolist(),
                         dynamic_weights=list(
                             zip(changed.tolist(), group_w[changed].tolist(), strict=True)
                         ),
-                    )
+                    ),
                 )
                 chosen = np.asarray(self._call(self._solver.subgraph), dtype=np.int64)
             except _FusionPanic:
