@@ -875,6 +875,13 @@ def _lagrange_pairs(
     return ids, edges
 
 
+def _cost_unit(problem: StableProblem) -> tuple[int, bool]:
+    """An integer ``q`` with every cost (splits, y-faces, regions) a multiple of
+    ``1 / q``, and whether that is exact (``_integer_scale``)."""
+    costs = np.concatenate([[1.0], problem.base.face_costs, problem.region_cost])
+    return _integer_scale(costs, float(np.abs(costs).sum()))
+
+
 def _edge_positions(g: StripGraph, n_edges: int) -> np.ndarray:
     """The graph edge of each mesh edge (``label``), -1 where it has none."""
     edge_pos = np.full(n_edges, -1, dtype=np.int64)
@@ -1004,8 +1011,7 @@ class _Search:
             if self.loops.size == 0
             else dataclasses.replace(g, u=g.u[links], v=g.v[links], label=g.label[links])
         )
-        costs = np.concatenate([[1.0], problem.base.face_costs, cost])
-        unit, exact = _integer_scale(costs, float(np.abs(costs).sum()))
+        unit, exact = _cost_unit(problem)
         scale = lcm(int(unit), int(_MU_GRID))
         self.session = None
         self.use_session = backend == "fusion-blossom" or (
@@ -1318,8 +1324,7 @@ def solve_stable_tjoin(
     limited = False
     # Every refinement's cost is a multiple of 1 / unit (the costs are simple
     # fractions), so a bound rounds up to the next multiple.
-    costs = np.concatenate([[1.0], problem.base.face_costs, problem.region_cost])
-    unit, exact_unit = _integer_scale(costs, float(np.abs(costs).sum()))
+    unit, exact_unit = _cost_unit(problem)
     if not exact_unit:
         unit = np.inf
 
