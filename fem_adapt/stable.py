@@ -1089,13 +1089,7 @@ class _Search:
                 in_join[used] = True
                 self.seed = (w.copy(), odd.copy(), in_join)
             return used
-        neg = np.flatnonzero(w < 0)
-        flipped = odd
-        if neg.size:  # taken by default; the matching may drop them at |w|
-            ends = np.concatenate([g.u[neg], g.v[neg]])
-            flipped = odd ^ (np.bincount(ends, minlength=g.n_nodes) % 2 == 1)
-        in_join = fresh_tjoin(g, np.abs(w), flipped, self.backend)
-        in_join[neg] ^= True
+        in_join = fresh_tjoin(g, w, odd, self.backend)
         if self.seed is None:
             self.seed = (w.copy(), odd.copy(), in_join.copy())
         return np.concatenate([links[in_join], loops])

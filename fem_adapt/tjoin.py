@@ -500,15 +500,21 @@ class _FusionPanic(Exception):
 
 
 def fresh_tjoin(g: StripGraph, weight: np.ndarray, odd: np.ndarray, backend: str = "auto"):
-    """A minimum T-join of ``g``'s edges for ``weight >= 0`` (``inf``: absent) and T = ``odd``.
+    """A minimum T-join of ``g``'s edges for ``weight`` (``inf``: absent) and T = ``odd``.
 
-    One :func:`min_tjoin` on a graph built for this solve; zero weights go to
+    One :func:`min_tjoin` on a graph built for this solve. Negative weights use
+    the standard transformation, as in :class:`TJoinSession`; zero weights go to
     PyMatching (fusion-blossom takes none). Returns a (K,) bool mask.
     """
+    neg = np.flatnonzero(weight < 0)
+    odd = odd.copy()
+    if neg.size:  # taken by default; the matching may drop them at |w|
+        ends = np.concatenate([g.u[neg], g.v[neg]])
+        odd ^= np.bincount(ends, minlength=g.n_nodes) % 2 == 1
+        weight = np.abs(weight)
+    odd[g.boundary_node] = False
     keep = np.flatnonzero(np.isfinite(weight))
     w = weight[keep]
-    odd = odd.copy()
-    odd[g.boundary_node] = False
     sub = StripGraph(
         n_nodes=g.n_nodes,
         u=g.u[keep],
@@ -522,6 +528,7 @@ def fresh_tjoin(g: StripGraph, weight: np.ndarray, odd: np.ndarray, backend: str
     used, _, _ = min_tjoin(sub, backend="pymatching" if np.any(w == 0) else backend)
     mask = np.zeros(g.u.size, dtype=bool)
     mask[keep[used]] = True
+    mask[neg] ^= True
     return mask
 
 
