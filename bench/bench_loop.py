@@ -81,7 +81,9 @@ class TimedStable:
     def __call__(self, mesh, split, history, round, previous=None):  # noqa: A002
         regions = getattr(previous, "regions", None)
         t0 = time.perf_counter()
-        problem = self._f(mesh, split, c=self.c, history=history, regions=regions)
+        # As stable_refiner does: refined meshes skip the input check.
+        topo = quad_topology(mesh.p, mesh.t, check=history is None)
+        problem = self._f(topo, split, c=self.c, history=history, regions=regions)
         t1 = time.perf_counter()
         solution = self._s(problem)
         t2 = time.perf_counter()

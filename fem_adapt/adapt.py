@@ -312,6 +312,8 @@ def stable_refiner(c: float = 1.0, *, method: str = "auto", time_limit: float = 
 
     def refine(mesh, split, history, round, previous=None):  # noqa: A002 (the protocol's name)
         regions = getattr(previous, "regions", None)
+        # As in simple_refiner: a mesh with a history passed the loop's validation.
+        topo = quad_topology(mesh.p, mesh.t, check=history is None)
         return refine_stable(
             mesh,
             split,
@@ -320,6 +322,7 @@ def stable_refiner(c: float = 1.0, *, method: str = "auto", time_limit: float = 
             regions=regions,
             method=method,
             time_limit=time_limit,
+            topology=topo,
         )
 
     refine.__name__ = f"stable_refiner(c={c:g})"
