@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse import csr_matrix
-from skfem import ElementVector
+from skfem import ElementQuad1, ElementVector
 from skfem.assembly import Dofs
 
 from .errors import InvalidProblemError
@@ -114,7 +114,11 @@ def _scalar_dofs(basis_or_none, mesh, elem) -> np.ndarray:
     scalar, dim = _scalar(elem)
     if basis_or_none is not None and dim == 1:
         return np.asarray(basis_or_none.element_dofs)
-    dofs = np.asarray(Dofs(mesh, scalar).element_dofs)
+    if type(scalar) is ElementQuad1:
+        # scikit-fem numbers Q1 DOFs as the vertices: its Dofs would rebuild ``t``.
+        dofs = np.asarray(mesh.t)
+    else:
+        dofs = np.asarray(Dofs(mesh, scalar).element_dofs)
     if basis_or_none is not None:
         # The interleaving transfer relies on scikit-fem numbering vector DOFs
         # as dim * scalar + component; check it rather than assume it.
@@ -124,8 +128,33 @@ def _scalar_dofs(basis_or_none, mesh, elem) -> np.ndarray:
     return dofs
 
 
+_CHUNK = 1 << 15
+"""Points per chunk of the transfer's geometry (a few hundred kB of temporaries)."""
+
+
 def _bilinear_weights(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
     return ((1 - a) * (1 - b), a * (1 - b), a * b, (1 - a) * b)
+
+
+def _dof_points(mesh, cells: np.ndarray, local_dof: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Points of local DOFs ``local_dof`` of ``cells``: ``sum_j table[local_dof, j] * corner_j``.
+
+    table (n_local, 4): the bilinear weights of each local DOF's reference
+    location. A vertex DOF is its corner itself: one gather from the mesh's
+    points instead of four (they come in random order, a cache miss each).
+    Returns (2, n).
+    """
+    at_corner = (np.count_nonzero(table, axis=1) == 1) & (table.max(axis=1) == 1.0)
+    vertex = at_corner[local_dof]
+    corner = np.argmax(table, axis=1)[local_dof]
+    if vertex.all():
+        return mesh.p[:, mesh.t[corner, cells]]
+    out = np.empty((2, cells.size))
+    at = np.flatnonzero(vertex)
+    out[:, at] = mesh.p[:, mesh.t[corner[at], cells[at]]]
+    at = np.flatnonzero(~vertex)
+    out[:, at] = np.einsum("djn,nj->dn", mesh.p[:, mesh.t[:, cells[at]]], table[local_dof[at]])
+    return out
 
 
 def _bilinear_map(corners: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -158,9 +187,12 @@ def _pull_back(
     scale = float(np.abs(target).max(initial=1.0))
     xi = xi.copy()
     # Most points sit exactly where the template puts them: iterate on the rest only.
-    a, b = xi
-    x = np.einsum("djn,jn->dn", corners, np.stack(_bilinear_weights(a, b)))
-    active = np.flatnonzero(np.abs(target - x).max(axis=0) > 1e-15 * scale)
+    w = _bilinear_weights(*xi)
+    r = target - (
+        corners[:, 0] * w[0] + corners[:, 1] * w[1] + corners[:, 2] * w[2] + corners[:, 3] * w[3]
+    )
+    np.abs(r, out=r)
+    active = np.flatnonzero(np.maximum(r[0], r[1]) > 1e-15 * scale)
     for _ in range(iterations):
         if active.size == 0:
             break
@@ -269,35 +301,39 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     position = np.flatnonzero(is_owner)
     dof_of_point = flat[position]
     child, local_dof = np.divmod(position, new_dofs.shape[0])
-    # The DOF's reference location in its child, then in the parent.
-    a, b = scalar.doflocs[local_dof].T  # (2, N_new)
-    w = _bilinear_weights(a, b)
+    # Each point's reference location in its child, then in the parent, one chunk
+    # of points at a time: the per-point corner arrays of a whole refinement are
+    # tens of MB, and on this scale fresh allocations (page faults) cost more than
+    # the arithmetic; chunks stay in cache and reuse their memory.
     # Template coordinates give the parent reference point directly; Newton on the
     # parent's bilinear map then moves it to the DOF's actual position, which
     # differs when vertices were placed through a non-affine original cell.
-    # One gather of whole per-child rows each (not four strided ones per corner).
-    wt = np.stack(w, axis=1)  # (N_new, 4)
+    weight_table = np.stack(_bilinear_weights(*scalar.doflocs.T), axis=1)  # (n_local_new, 4)
     rows = np.ascontiguousarray(np.asarray(local).transpose(2, 0, 1))  # (M', 2, 4)
-    xp = np.einsum("ndj,nj->dn", rows[child], wt)  # (2, N_new)
-    corner_pts = mesh_new.p[:, mesh_new.t[:, child]]  # (2, 4, N_new)
-    target = np.einsum("djn,nj->dn", corner_pts, wt)
     cell = parent[child]
-    # Corners per old cell first, then per point: ``cell`` is sorted, so this streams.
-    corners_old = mesh_old.p[:, mesh_old.t]  # (2, 4, M)
-    xp = _pull_back(corners_old[:, :, cell], target, xp)
     if candidates is not None:
         candidates = np.asarray(candidates, dtype=np.int64)
         if candidates.ndim != 2 or candidates.shape[0] != mesh_old.t.shape[1]:
             raise InvalidProblemError(
                 f"candidates must have shape ({mesh_old.t.shape[1]}, K), got {candidates.shape}"
             )
-        _relocate(mesh_old, cell, xp, target, candidates)
-    phi, _, _ = reference_basis(name, xp, values_only=True)  # (n_local_old, N_new)
-    cols = old_dofs[:, cell]  # (n_local_old, N_new)
-    # Back from cell order to DOF order for the rows.
-    point_of_dof = np.empty(n_new, dtype=np.int64)
-    point_of_dof[dof_of_point] = np.arange(n_new)
-    phi, cols = phi[:, point_of_dof], cols[:, point_of_dof]
+    n_local_old = old_dofs.shape[0]
+    # Written in DOF order (rows of the matrix) straight from the cell-ordered chunks.
+    phi = np.empty((n_local_old, n_new))
+    cols = np.empty((n_local_old, n_new), dtype=old_dofs.dtype)
+    # Old corners per cell once: ``cell`` is sorted, so the chunks' gathers stream.
+    corners_old = mesh_old.p[:, mesh_old.t]  # (2, 4, M)
+    for lo in range(0, n_new, _CHUNK):
+        part = slice(lo, lo + _CHUNK)
+        kids, wt, cells = child[part], weight_table[local_dof[part]], cell[part]
+        xp = np.einsum("ndj,nj->dn", rows[kids], wt)  # (2, n)
+        target = _dof_points(mesh_new, kids, local_dof[part], weight_table)
+        xp = _pull_back(corners_old[:, :, cells], target, xp)
+        if candidates is not None:
+            _relocate(mesh_old, cells, xp, target, candidates)  # updates ``cell`` in place
+        rows_of_part = dof_of_point[part]
+        phi[:, rows_of_part] = reference_basis(name, xp, values_only=True)[0]
+        cols[:, rows_of_part] = old_dofs[:, cells]
     # Lagrange functions vanish at most nested points; drop round-off zeros. Row j
     # holds the kept entries of column j of phi: build the CSR arrays directly
     # (a COO matrix would sort all entries).
