@@ -248,24 +248,34 @@ def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTo
     lo = np.minimum(a, b)
     hi = np.maximum(a, b)
     keys = (lo * n + hi).ravel()  # halfedge (k, f) at k * m + f
-    uniq, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    # One sort of the halfedge keys gives the edges (sorted, as scikit-fem's facets)
+    # and each edge's halfedges; np.unique plus a second argsort did it in two.
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    starts = np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
+    counts = np.diff(np.append(starts, keys.size))
     if counts.max(initial=0) > 2:
         bad = np.flatnonzero(counts > 2)
-        k0 = int(uniq[bad[0]])
+        k0 = int(sorted_keys[starts[bad[0]]])
         faces = np.flatnonzero((keys == k0).reshape(4, m).any(axis=0))
         raise InvalidMeshError(
             f"edges are non-manifold: edge ({k0 // n}, {k0 % n}) is shared by "
             f"{counts[bad[0]]} cells {faces.tolist()}, expected at most 2 "
             f"({len(bad)} such edges in all)"
         )
-    n_edges = len(uniq)
+    n_edges = len(starts)
+    uniq = sorted_keys[starts]
     edges = np.vstack([uniq // n, uniq % n])
+    edge_of_sorted = np.cumsum(np.concatenate([[False], sorted_keys[1:] != sorted_keys[:-1]]))
+    inverse = np.empty(keys.size, dtype=np.int64)
+    inverse[order] = edge_of_sorted
     face_edges = inverse.reshape(4, m)
-    order = np.argsort(inverse, kind="stable")
-    first = np.zeros(n_edges, dtype=np.int64)
-    first[1:] = np.cumsum(counts)[:-1]
-    h_first = order[first]
-    h_second = np.where(counts == 2, order[np.minimum(first + 1, len(order) - 1)], -1)
+    # The two halfedges of an edge, the smaller index first (the order a stable sort gives).
+    paired = counts == 2
+    h_a = order[starts]
+    h_b = order[np.minimum(starts + 1, keys.size - 1)]
+    h_first = np.where(paired, np.minimum(h_a, h_b), h_a)
+    h_second = np.where(paired, np.maximum(h_a, h_b), -1)
     edge_faces = np.vstack([h_first % m, np.where(h_second >= 0, h_second % m, -1)])
     edge_local = np.vstack([h_first // m, np.where(h_second >= 0, h_second // m, -1)])
     boundary = counts == 1
