@@ -47,7 +47,7 @@ from .milp import RowBuilder
 from .solution import relative_gap, solution_summary
 from .stripgraph import TURN, StripGraph
 from .tjoin import TJoinCache, _integer_scale, _Unmatchable, fresh_tjoin, min_tjoin
-from .topology import QuadTopology, sub_topology
+from .topology import QuadTopology
 from .transfer import _pull_back
 
 __all__ = [
@@ -1627,7 +1627,13 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     """
     from skfem import MeshQuad1
 
-    from .templates import MeshHistory, RefinedMesh, apply_refinement, inherit_subdomains
+    from .templates import (
+        MeshHistory,
+        RefinedMesh,
+        apply_refinement,
+        facet_ids,
+        inherit_subdomains,
+    )
 
     prob = solution.problem
     topo = prob.topology
@@ -1635,32 +1641,25 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     m, n = topo.n_faces, topo.n_vertices
     regions = prob.regions
     opened = np.flatnonzero(solution.opened)
-    if history is None and opened.size:
-        history = MeshHistory.identity(p, t)
-    hist = history
+    # The grid needs parametric corners; the ordinary templates keep their fast
+    # path for an original mesh.
+    hist = history if history is not None or not opened.size else MeshHistory.identity(p, t)
     in_open = np.zeros(m, dtype=bool)
     in_open[regions.faces[opened].ravel()] = True
-    sub_faces = np.flatnonzero(~in_open)
 
-    # Outside the opened regions: the ordinary templates.
-    if sub_faces.size == m:
-        topo_sub, sub_to_cur = topo, np.arange(topo.n_edges)
-        hist_sub = history  # None keeps the fast path for an original mesh
-    else:
-        topo_sub, sub_to_cur = sub_topology(topo, sub_faces)
-        hist_sub = MeshHistory(
-            origin=hist.origin[sub_faces],
-            param=hist.param[:, :, sub_faces],
-            origin_corners=hist.origin_corners[:, :, sub_faces],
-        )
-    split_sub = solution.split[sub_to_cur]
+    # The ordinary templates everywhere but in the opened regions, whose faces are
+    # left out (the grid cells take their place) while their split edges still get
+    # their points: the long edges' midpoints L1, L2 and the short edges' midpoints
+    # are the grid's. Only the diagonal (c, v3) has no place in the grid.
+    split_all = solution.split.copy()
+    split_all[prob.region_edges[opened, DIAG]] = False
     out1 = apply_refinement(
-        _Bare(p, t[:, sub_faces]), _plain_solution(topo_sub, split_sub), history=hist_sub
+        _Bare(p, t), _plain_solution(topo, split_all), history=history, omit=in_open
     )
     p1 = out1.mesh.p
     mid = np.full(topo.n_edges, -1, dtype=np.int64)
-    sub_split = np.flatnonzero(split_sub)
-    mid[sub_to_cur[sub_split]] = n + np.arange(sub_split.size)
+    split_ids = np.flatnonzero(split_all)
+    mid[split_ids] = n + np.arange(split_ids.size)
 
     # Opened regions: the grid cells, refined like any four quads.
     ro = opened.size
@@ -1670,24 +1669,10 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
         grid_param = _grid_param(hist.param, YRegions(regions.faces[opened], verts), t)
         a_faces = regions.faces[opened, 0]
         l_ids = np.stack([mid[re[:, LONG1]], mid[re[:, LONG2]]], axis=1)  # (Ro, 2)
-        # Long edges on the domain boundary have no outside face to make their midpoint.
-        missing = l_ids < 0
-        # One new midpoint per long edge, even when two opened regions share it; the
-        # grid of a region that has it as a short edge then reuses it (below).
-        long_e = re[:, [LONG1, LONG2]][missing]
-        uniq, first, inv = np.unique(long_e, return_index=True, return_inverse=True)
-        l_ids[missing] = p1.shape[1] + inv
-        mid[uniq] = p1.shape[1] + np.arange(uniq.size)
-        # Parametric position of L1 = G2 corner 1, L2 = G0 corner 3.
-        l_param = np.stack(
-            [grid_param[:, 1, 4 * np.arange(ro) + 2], grid_param[:, 3, 4 * np.arange(ro)]],
-            axis=2,
-        )  # (2, Ro, 2)
+        if np.any(l_ids < 0):  # pragma: no cover - an opened region splits its long edges
+            raise SolverError("internal error: an opened region with an unsplit long edge")
         corners = hist.origin_corners[:, :, a_faces]  # (2, 4, Ro)
-        a_, b_ = l_param[0], l_param[1]
-        w = np.stack([(1 - a_) * (1 - b_), a_ * (1 - b_), a_ * b_, (1 - a_) * b_])  # (4,Ro,2)
-        l_xy = np.einsum("dkr,krj->drj", corners, w)  # (2, Ro, 2)
-        p_g = np.concatenate([p1, l_xy[:, missing][:, first]], axis=1)
+        p_g = p1
         roles = np.concatenate([verts, l_ids], axis=1)  # (Ro, 9)
         t_g = roles[:, GRID_CORNERS].reshape(4 * ro, 4).T
         topo_g = quad_topology_unchecked(p_g, t_g)
@@ -1726,7 +1711,7 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
         g_parent = regions.faces[
             opened[np.arange(4 * ro) // 4], GRID_PARENT_ROLE[np.arange(4 * ro) % 4]
         ]
-        parent = np.concatenate([sub_faces[out1.parent], g_parent[out2.parent]])
+        parent = np.concatenate([out1.parent, g_parent[out2.parent]])
         origin = np.concatenate([out1.history.origin, out2.history.origin])
         param = np.concatenate([out1.history.param, out2.history.param], axis=2)
         ocorners = np.concatenate(
@@ -1751,7 +1736,7 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
         local = np.concatenate([out1.local, loc2], axis=2)
     else:
         p_out, t_out = p1, out1.mesh.t
-        parent = sub_faces[out1.parent]
+        parent = out1.parent
         origin, param = out1.history.origin, out1.history.param
         ocorners, template = out1.history.origin_corners, out1.template
         y_region, local = out1.y_region, out1.local
@@ -1759,22 +1744,29 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     # Named boundaries and subdomains, through the split edges' midpoints.
     boundaries = None
     named = getattr(mesh, "boundaries", None)
-    final_topo = None
     if named:
-        final_topo = quad_topology_unchecked(p_out, t_out)
-        boundaries = {}
-        for name, facets in named.items():
-            facets = np.asarray(facets, dtype=np.int64)
+
+        def pieces(facets: np.ndarray) -> np.ndarray:
+            """The output edges ``(K', 2)`` the input edges ``facets`` became."""
             ends = topo.edges[:, facets]
             cut = mid[facets] >= 0
-            pairs = np.concatenate(
+            return np.concatenate(
                 [
                     ends[:, ~cut].T,
                     np.stack([ends[0, cut], mid[facets[cut]]], axis=1),
                     np.stack([mid[facets[cut]], ends[1, cut]], axis=1),
                 ]
             )
-            boundaries[name] = np.sort(final_topo.edge_ids(pairs))
+
+        # The output boundary is the input boundary's pieces: enough to number
+        # the output facets without building the output topology (a full sort).
+        outer = pieces(np.flatnonzero(topo.boundary))
+        boundaries = {
+            name: np.sort(
+                facet_ids(t_out, p_out.shape[1], outer, pieces(np.asarray(f, dtype=np.int64)))
+            )
+            for name, f in named.items()
+        }
     subdomains = inherit_subdomains(getattr(mesh, "subdomains", None), parent, m)
     out_mesh = MeshQuad1(p_out, t_out, _boundaries=boundaries, _subdomains=subdomains)
     out_hist = MeshHistory(origin=origin, param=param, origin_corners=ocorners)
@@ -1789,9 +1781,8 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     )
     # Regions of the output: frozen ones (their faces were copied) and new ones.
     frozen = np.flatnonzero(~solution.opened)
-    sub_index = np.full(m, -1, dtype=np.int64)
-    sub_index[sub_faces] = np.arange(sub_faces.size)
-    carried_faces = np.searchsorted(out1.parent, sub_index[regions.faces[frozen]])
+    # A frozen region's faces are unsplit: one child each, found by its parent.
+    carried_faces = np.searchsorted(out1.parent, regions.faces[frozen])
     new = regions_from_labels(t_out, param, y_region)
     next_regions = YRegions(
         faces=np.concatenate([carried_faces.reshape(-1, 3), new.faces]),

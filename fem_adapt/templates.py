@@ -556,7 +556,11 @@ def _chunks(n: int):
 
 
 def apply_refinement(
-    mesh: MeshQuad1, solution: RefinementSolution, *, history: MeshHistory | None = None
+    mesh: MeshQuad1,
+    solution: RefinementSolution,
+    *,
+    history: MeshHistory | None = None,
+    omit: np.ndarray | None = None,
 ) -> RefinedMesh:
     """Refine a quad mesh with the templates selected by a split mask.
 
@@ -570,6 +574,11 @@ def apply_refinement(
         Where the faces of ``mesh`` lie in the original mesh, e.g. the ``history``
         of a previous :class:`RefinedMesh`. None means ``mesh`` is the original
         (equivalent to ``MeshHistory.identity(mesh.p, mesh.t)``).
+    omit : (M,) bool array, optional
+        Cells to leave out of the output, for a caller that puts other cells in
+        their place (the stable refinement's opened y-regions). Their split edges
+        still get their points; their own split pattern is not checked. Not with
+        named boundaries (their facets could lie on the omitted cells).
 
     Returns
     -------
@@ -595,11 +604,19 @@ def apply_refinement(
     edges = topo.edges
     face_edges = topo.face_edges
 
+    if omit is None:
+        omit = np.zeros(n_faces, dtype=bool)
+    else:
+        omit = np.asarray(omit, dtype=bool)
+        if omit.shape != (n_faces,):
+            raise InvalidProblemError(f"omit must have shape ({n_faces},), got {omit.shape}")
+        if getattr(mesh, "boundaries", None):
+            raise InvalidProblemError("omit cannot be combined with named boundaries")
     bits = split[face_edges].astype(np.uint8)
     pattern = (bits[0] | (bits[1] << 1) | (bits[2] << 2) | (bits[3] << 3)).astype(np.intp)
     valid = np.array([tab is not None for tab in tables])
-    if not valid[pattern].all():
-        bad = np.flatnonzero(~valid[pattern])
+    if not (valid[pattern] | omit).all():
+        bad = np.flatnonzero(~(valid[pattern] | omit))
         raise InvalidProblemError(
             f"faces {_preview(bad)} have an odd number of split edges, which scheme "
             f"{scheme!r} cannot refine (face {bad[0]} splits local edges "
@@ -609,10 +626,10 @@ def apply_refinement(
     n_interior_tab = np.array([tab.n_interior if tab else 0 for tab in tables], dtype=np.int64)
     is_y_tab = np.array([bool(tab) and tab.code in Y_TEMPLATES for tab in tables])
 
-    n_children = n_children_tab[pattern]
+    n_children = np.where(omit, 0, n_children_tab[pattern])
     child_start = _exclusive_cumsum(n_children)
     n_out = int(n_children.sum())
-    n_interior = n_interior_tab[pattern]
+    n_interior = np.where(omit, 0, n_interior_tab[pattern])
     split_ids = np.flatnonzero(split)
     n_split = len(split_ids)
     interior_base = n_vertices + per_edge * n_split
@@ -665,8 +682,10 @@ def apply_refinement(
     inner_lo: list[np.ndarray] = []
     inner_hi: list[np.ndarray] = []
 
-    order = np.argsort(pattern, kind="stable")  # groups of equal pattern, in face order
-    group_end = np.cumsum(np.bincount(pattern, minlength=16))
+    kept = np.flatnonzero(~omit)
+    # Groups of equal pattern, in face order.
+    order = kept[np.argsort(pattern[kept], kind="stable")]
+    group_end = np.cumsum(np.bincount(pattern[kept], minlength=16))
     for code in range(16):
         group = order[(group_end[code - 1] if code else 0) : group_end[code]]
         if len(group) == 0:
@@ -717,7 +736,7 @@ def apply_refinement(
                 inner_lo.append(np.minimum(pairs[0], pairs[1]).ravel())
                 inner_hi.append(np.maximum(pairs[0], pairs[1]).ravel())
 
-    is_y = is_y_tab[pattern]
+    is_y = is_y_tab[pattern] & ~omit
     y_of_face = np.where(is_y, np.cumsum(is_y) - 1, -1)
     y_region = np.repeat(y_of_face, n_children)
 
@@ -765,6 +784,52 @@ def inherit_subdomains(
         inside[np.asarray(cells, dtype=np.int64)] = True
         out[name] = np.flatnonzero(inside[parent])
     return out
+
+
+def facet_ids(
+    t: np.ndarray, n_vertices: int, boundary_pairs: np.ndarray, pairs: np.ndarray
+) -> np.ndarray:
+    """Facet ids (scikit-fem's sorted order) of vertex ``pairs`` of the quad mesh ``t``.
+
+    Parameters
+    ----------
+    t : (4, M) int array
+        A conforming, consistently oriented quad mesh.
+    n_vertices : int
+    boundary_pairs : (B, 2) int array
+        The mesh's boundary edges (each once, either order): an interior edge is
+        in two cells, a boundary edge in one, which fixes the number of distinct
+        edges per lower vertex without sorting all of them.
+    pairs : (K, 2) int array
+        The edges to look up; each must be an edge of ``t``.
+
+    Returns
+    -------
+    (K,) int array
+        As ``quad_topology(p, t).edge_ids(pairs)``, in time linear in ``M``
+        plus a sort of the edges at the queries' lower vertices only.
+    """
+    a = np.asarray(t, dtype=np.int64)
+    b = np.roll(a, -1, axis=0)
+    lo_all, hi_all = np.minimum(a, b).ravel(), np.maximum(a, b).ravel()
+    boundary_pairs = np.asarray(boundary_pairs, dtype=np.int64).reshape(-1, 2)
+    twice = np.bincount(lo_all, minlength=n_vertices) + np.bincount(
+        boundary_pairs.min(axis=1), minlength=n_vertices
+    )
+    if np.any(twice % 2):
+        raise AssertionError("boundary_pairs is not the boundary of the mesh")
+    start = _exclusive_cumsum(twice // 2)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    q_lo, q_hi = pairs.min(axis=1), pairs.max(axis=1)
+    mark = np.zeros(n_vertices, dtype=bool)
+    mark[q_lo] = True
+    sel = mark[lo_all]
+    keys = np.unique(lo_all[sel] * n_vertices + hi_all[sel])
+    q = q_lo * n_vertices + q_hi
+    pos = np.searchsorted(keys, q)
+    if keys.size == 0 or not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], q):
+        raise AssertionError("a looked-up pair is not an edge of the mesh")
+    return start[q_lo] + pos - np.searchsorted(keys, q_lo * n_vertices)
 
 
 def _map_boundaries(

@@ -514,3 +514,69 @@ def test_search_nodes_equal_their_own_graphs(c, n, last):
         assert out.bound == pytest.approx(out.value)  # no multipliers
         checked += 1
     assert checked >= 20
+
+
+def _named_facets_by_geometry(mesh):
+    """Facets on x = 0, on y = 0 and on the interior line x = 0.5 of a unit-square mesh."""
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    ends = mesh.p[:, mesh.facets]
+    on = {
+        "left": np.isclose(ends[0], 0.0).all(axis=0),
+        "bottom": np.isclose(ends[1], 0.0).all(axis=0),
+        "cut": np.isclose(ends[0], 0.5).all(axis=0) & (mid[1] > 0) & (mid[1] < 1),
+    }
+    return {name: np.flatnonzero(mask) for name, mask in on.items()}
+
+
+@pytest.mark.parametrize("c", [0.5, 1.0])
+def test_named_boundaries_follow_stable_rounds(c):
+    """Named facet sets (outer sides and an interior line) stay exactly the facets on them.
+
+    apply_stable numbers the output facets without building the output topology
+    (templates.facet_ids); the reference here is geometry, independent of it.
+    """
+    mesh = grid(12, 12)
+    mesh = mesh.with_boundaries(
+        {
+            "left": lambda x: np.isclose(x[0], 0.0),
+            "bottom": lambda x: np.isclose(x[1], 0.0),
+        }
+    )
+    named = dict(mesh.boundaries)
+    named["cut"] = _named_facets_by_geometry(mesh)["cut"]
+    mesh = type(mesh)(mesh.p, mesh.t, _boundaries=named)
+    history = regions = None
+    opened = 0
+    for k in range(4):
+        topo = quad_topology(mesh.p, mesh.t)
+        mid = topo.p[:, topo.edges].mean(axis=1)
+        # A front through the corner at the origin and across the interior line.
+        ring = np.abs(np.hypot(mid[0] - 0.45, mid[1] - 0.1) - 0.25)
+        split = np.flatnonzero(ring < 0.6 / (12 * 2**k))
+        out = refine_stable(mesh, split, c=c, history=history, regions=regions)
+        opened += int(out.refined.solution.opened.sum())
+        expected = _named_facets_by_geometry(out.mesh)
+        for name in ("left", "bottom", "cut"):
+            assert np.array_equal(out.mesh.boundaries[name], expected[name]), (k, name)
+        mesh, history, regions = out.mesh, out.history, out.regions
+    assert opened > 0  # the opened-region branch of apply_stable was exercised
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(2, 9), seed=st.integers(0, 10_000), k=st.integers(1, 12))
+def test_facet_ids_equal_the_topology_edge_ids(n, seed, k):
+    from fem_adapt.templates import facet_ids
+
+    rng = np.random.default_rng(seed)
+    mesh = jittered_grid(n, n, seed=seed)
+    topo = quad_topology(mesh.p, mesh.t)
+    split = rng.choice(topo.n_edges, size=min(k, topo.n_edges), replace=False)
+    out = apply_refinement(mesh, solve(formulate(topo, split, c=1.0)))
+    t2 = quad_topology(out.mesh.p, out.mesh.t)
+    outer = t2.edges[:, t2.boundary].T
+    ask = rng.permutation(t2.n_edges)[: max(1, t2.n_edges // 3)]
+    pairs = t2.edges[:, ask].T
+    pairs[::2] = pairs[::2, ::-1]  # either order
+    assert np.array_equal(facet_ids(out.mesh.t, t2.n_vertices, outer, pairs), ask)
+    with pytest.raises(AssertionError, match="not the boundary"):
+        facet_ids(out.mesh.t, t2.n_vertices, outer[1:], pairs)
