@@ -636,3 +636,32 @@ def test_odd_face_is_rejected_by_the_simple_scheme():
     odd[topo.face_edges[0, 0]] = True
     with pytest.raises(InvalidProblemError, match="odd"):
         apply_refinement(mesh, dataclasses.replace(sol, split=odd))
+
+
+def test_omitted_cells_leave_their_points_and_only_their_children_out():
+    """``omit``: the other cells come out as without it; split edges keep their points."""
+    from fem_adapt.meshes import jittered_grid
+    from fem_adapt.solve import solve
+
+    mesh = jittered_grid(6, 5, seed=3)
+    topo = quad_topology(mesh.p, mesh.t)
+    solution = solve(formulate(topo, [3, 17, 40], c=1.0))
+    full = apply_refinement(mesh, solution)
+    omit = np.zeros(topo.n_faces, dtype=bool)
+    omit[[0, 7, 8, 20]] = True
+    part = apply_refinement(mesh, solution, omit=omit)
+    kept = ~omit[full.parent]
+    assert not omit[part.parent].any()
+    assert np.array_equal(part.parent, full.parent[kept])
+    # Same points (every split edge's point, even next to omitted cells only).
+    edge_points = topo.n_vertices + int(solution.split.sum())
+    assert np.allclose(part.mesh.p[:, :edge_points], full.mesh.p[:, :edge_points])
+    # Children of kept cells: the same corners and parametric data.
+    assert np.allclose(part.mesh.p[:, part.mesh.t], full.mesh.p[:, full.mesh.t[:, kept]])
+    assert np.array_equal(part.history.param, full.history.param[:, :, kept])
+    assert np.array_equal(part.template, full.template[kept])
+    with pytest.raises(InvalidProblemError, match=r"omit must have shape \(30,\)"):
+        apply_refinement(mesh, solution, omit=omit[:-1])
+    named = MeshQuad1(mesh.p, mesh.t, _boundaries={"b": np.array([0, 1])})
+    with pytest.raises(InvalidProblemError, match="named boundaries"):
+        apply_refinement(named, solution, omit=omit)
