@@ -39,57 +39,63 @@ from fem_adapt.transfer import transfer_plan  # noqa: E402
 STAGES = ("t_solve", "t_estimate", "t_mark", "t_refine", "t_validate", "t_transfer")
 
 
-class TimedSimple:
-    """The default refinement step, timing formulate / solve / apply per round.
+def simple_step(mesh, split, history, previous=None, c: float = 1.0):
+    """The default refinement step as simple_refiner runs it, with its stage times.
+
+    Returns the refined mesh, the transfer's candidate cells (None) and the
+    times ``{"formulate", "tjoin", "apply"}``.
+    """
+    t0 = time.perf_counter()
+    # As simple_refiner does: refined meshes skip the input check.
+    topo = quad_topology(mesh.p, mesh.t, check=history is None)
+    problem = formulate(topo, split, c=c, no_y=~square_faces(history, mesh.t.shape[1]))
+    t1 = time.perf_counter()
+    solution = solve(problem)
+    t2 = time.perf_counter()
+    refined = apply_refinement(mesh, solution, history=history)
+    t3 = time.perf_counter()
+    return refined, None, {"formulate": t1 - t0, "tjoin": t2 - t1, "apply": t3 - t2}
+
+
+def stable_step(mesh, split, history, previous=None, c: float = 1.0):
+    """The stable refinement step as stable_refiner runs it (regions in ``previous``).
+
+    Returns the StableRefinedMesh, the transfer's candidate cells (the other faces
+    of each face's y-region, as the loop passes them) and the stage times.
+    """
+    from fem_adapt.adapt import _region_candidates
+    from fem_adapt.stable import apply_stable, formulate_stable, solve_stable
+
+    t0 = time.perf_counter()
+    topo = quad_topology(mesh.p, mesh.t, check=history is None)
+    regions = getattr(previous, "regions", None)
+    problem = formulate_stable(topo, split, c=c, history=history, regions=regions)
+    t1 = time.perf_counter()
+    solution = solve_stable(problem)
+    t2 = time.perf_counter()
+    out = apply_stable(mesh, solution, history=history)
+    t3 = time.perf_counter()
+    candidates = _region_candidates(previous, mesh.t.shape[1])
+    return out, candidates, {"formulate": t1 - t0, "tjoin": t2 - t1, "apply": t3 - t2}
+
+
+class Timed:
+    """A refinement step for the loop that records its stage times per round.
 
     Rounds with ``keep_min`` to ``keep_max`` elements keep their input (mesh,
-    split, history) for :func:`replay_table`.
+    split, history, previous) for :func:`replay_table`.
     """
 
-    def __init__(self, c: float = 1.0, keep_min: int = 10_000, keep_max: int = 0):
-        self.c = c
+    def __init__(self, step, c: float = 1.0, keep_min: int = 10_000, keep_max: int = 0):
+        self.step, self.c = step, c
         self.parts: dict[int, dict[str, float]] = {}
         self.inputs: dict[int, tuple] = {}
         self.keep = (keep_min, keep_max)
 
-    def __call__(self, mesh, split, history, round):  # noqa: A002
-        if self.keep[0] <= mesh.t.shape[1] <= self.keep[1]:
-            self.inputs[round] = (mesh, split, history)
-        t0 = time.perf_counter()
-        # As simple_refiner does: refined meshes skip the input check.
-        topo = quad_topology(mesh.p, mesh.t, check=history is None)
-        problem = formulate(topo, split, c=self.c, no_y=~square_faces(history, mesh.t.shape[1]))
-        t1 = time.perf_counter()
-        solution = solve(problem)
-        t2 = time.perf_counter()
-        refined = apply_refinement(mesh, solution, history=history)
-        t3 = time.perf_counter()
-        self.parts[round] = {"formulate": t1 - t0, "tjoin": t2 - t1, "apply": t3 - t2}
-        return refined
-
-
-class TimedStable:
-    """The stable refinement step (regions carried in ``previous``), timed per round."""
-
-    def __init__(self, c: float = 1.0):
-        from fem_adapt.stable import apply_stable, formulate_stable, solve_stable
-
-        self.c = c
-        self.parts: dict[int, dict[str, float]] = {}
-        self._f, self._s, self._a = formulate_stable, solve_stable, apply_stable
-
     def __call__(self, mesh, split, history, round, previous=None):  # noqa: A002
-        regions = getattr(previous, "regions", None)
-        t0 = time.perf_counter()
-        # As stable_refiner does: refined meshes skip the input check.
-        topo = quad_topology(mesh.p, mesh.t, check=history is None)
-        problem = self._f(topo, split, c=self.c, history=history, regions=regions)
-        t1 = time.perf_counter()
-        solution = self._s(problem)
-        t2 = time.perf_counter()
-        out = self._a(mesh, solution, history=history)
-        t3 = time.perf_counter()
-        self.parts[round] = {"formulate": t1 - t0, "tjoin": t2 - t1, "apply": t3 - t2}
+        if self.keep[0] <= mesh.t.shape[1] <= self.keep[1]:
+            self.inputs[round] = (mesh, split, history, previous)
+        out, _, self.parts[round] = self.step(mesh, split, history, previous, self.c)
         return out
 
 
@@ -133,12 +139,15 @@ def rounds_table(result, parts, min_elements: int) -> list[str]:
     return lines
 
 
-def replay_table(inputs: dict[int, tuple], c: float = 1.0, repeats: int = 3) -> list[str]:
+def replay_table(
+    inputs: dict[int, tuple], c: float = 1.0, repeats: int = 3, stable: bool = False
+) -> list[str]:
     """Each kept round again: FE solve, then refinement + transfer, ``repeats`` times.
 
     The two are interleaved and the minimum of each is kept, so that the noise of
     a shared machine (which moves single timings by a factor of up to two) hits
-    both sides alike.
+    both sides alike. ``stable``: the inputs are the stable run's (with the
+    previous round's regions) and the refinement is the stable one.
     """
     case = make_case("Q1")
     head = (
@@ -147,24 +156,21 @@ def replay_table(inputs: dict[int, tuple], c: float = 1.0, repeats: int = 3) -> 
         " refine + transfer us/new elem |"
     )
     lines = [head, "|" + "---|" * 8]
-    for k, (mesh, split, history) in sorted(inputs.items()):
+    step = stable_step if stable else simple_step
+    for k, (mesh, split, history, previous) in sorted(inputs.items()):
         solves, totals, parts = [], [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
             fe = case.problem.solve(mesh)
             t1 = time.perf_counter()
-            topo = quad_topology(mesh.p, mesh.t, check=history is None)
-            problem = formulate(topo, split, c=c, no_y=~square_faces(history, mesh.t.shape[1]))
-            t2 = time.perf_counter()
-            solution = solve(problem)
-            t3 = time.perf_counter()
-            refined = apply_refinement(mesh, solution, history=history)
+            out, candidates, times = step(mesh, split, history, previous, c)
+            refined = getattr(out, "refined", out)
             t4 = time.perf_counter()
-            transfer_plan(refined, fe.basis).apply(fe.u)
+            transfer_plan(refined, fe.basis, candidates=candidates).apply(fe.u)
             t5 = time.perf_counter()
             solves.append(t1 - t0)
             totals.append(t5 - t1)
-            parts.append((t2 - t1, t3 - t2, t4 - t3, t5 - t4))
+            parts.append((times["formulate"], times["tjoin"], times["apply"], t5 - t4))
         best = parts[int(np.argmin(totals))]
         new = refined.mesh.t.shape[1]
         lines.append(
@@ -255,10 +261,11 @@ def main() -> None:
         " (`validate_refinement`) is reported apart.",
         "",
     ]
-    simple = TimedSimple(keep_max=int(args.replay_max))
+    simple = Timed(simple_step, keep_max=int(args.replay_max))
+    stable = Timed(stable_step, keep_max=stable_max)
     for name, refiner, cap in (
         ("simple refinement (y-configurations in parametric squares)", simple, max_el),
-        ("stable refinement (paper Problem 13)", TimedStable(), stable_max),
+        ("stable refinement (paper Problem 13)", stable, stable_max),
     ):
         print(f"== {name}, up to {cap} elements", flush=True)
         start = time.perf_counter()
@@ -277,6 +284,17 @@ def main() -> None:
         " shared machine vary by up to 2x).",
         "",
         *replay_table(simple.inputs),
+        "",
+    ]
+    print("== replay (stable): solve vs stable refinement + transfer", flush=True)
+    out += [
+        "## Side by side: solve vs refinement + transfer (stable), min of 3 interleaved runs",
+        "",
+        "The same for the kept rounds of the stable run: formulate_stable (with the"
+        " previous round's y-regions), solve_stable, apply_stable, and the transfer with"
+        " the opened regions' faces as candidate cells, as the loop runs them.",
+        "",
+        *replay_table(stable.inputs, stable=True),
         "",
     ]
     print("== DOFs for 1% energy error", flush=True)
