@@ -167,23 +167,23 @@ def _reduce(g: StripGraph) -> tuple[StripGraph, np.ndarray, np.ndarray, float]:
     """
     n = g.n_nodes
     u, v, w = g.u, g.v, g.weight
-    group = np.arange(u.size, dtype=np.int64)
     odd = g.odd.copy()
-    forced = np.zeros(u.size, dtype=bool)
     forced_weight = 0.0
     free = np.zeros(n, dtype=bool)
     free[g.boundary_node] = True
     nodes = np.arange(n)  # original id of each current node
+    # Each pass maps the current edges to the next ones (-1: gone), and may force
+    # some of them first. The maps are composed once at the end, from the last
+    # (small) edge set back to the first, instead of relabelling every original
+    # edge on every pass.
+    steps: list[tuple[np.ndarray, np.ndarray | None]] = []
 
-    def relabel(new_edge: np.ndarray) -> np.ndarray:
-        return np.where(group >= 0, new_edge[np.maximum(group, 0)], -1)
-
-    def keep_only(keep: np.ndarray) -> None:
-        nonlocal u, v, w, group
+    def keep_only(keep: np.ndarray, taken: np.ndarray | None = None) -> None:
+        nonlocal u, v, w
         new_edge = np.full(u.size, -1, dtype=np.int64)
         new_edge[keep] = np.arange(int(keep.sum()))
+        steps.append((new_edge, taken))
         u, v, w = u[keep], v[keep], w[keep]
-        group = relabel(new_edge)
 
     for _ in range(200):
         deg = _edge_degrees(n, u, v)
@@ -192,18 +192,17 @@ def _reduce(g: StripGraph) -> tuple[StripGraph, np.ndarray, np.ndarray, float]:
         if leaf.any():
             take = (leaf & odd)[u] | (leaf & odd)[v]
             taken = np.flatnonzero(take)
-            forced |= (group >= 0) & take[np.maximum(group, 0)]
             forced_weight += float(w[taken].sum())
             flips = np.bincount(u[taken], minlength=n) + np.bincount(v[taken], minlength=n)
             odd ^= flips % 2 == 1
             odd[free] = False
-            keep_only(~(take | leaf[u] | leaf[v]))
+            keep_only(~(take | leaf[u] | leaf[v]), take)
             deg = _edge_degrees(n, u, v)
             changed = True
         through = (deg == 2) & ~odd & ~free
         if through.any():
             u, v, w, new_edge = _series_step(n, u, v, w, through)
-            group = relabel(new_edge)
+            steps.append((new_edge, None))
             changed = True
             # Runs may close into loops or run parallel: loops never help, and of
             # parallel edges only the cheapest can.
@@ -228,8 +227,23 @@ def _reduce(g: StripGraph) -> tuple[StripGraph, np.ndarray, np.ndarray, float]:
             n = nodes.size
             free = np.zeros(n, dtype=bool)
             free[-1] = True
-    if u is g.u:  # nothing to reduce (every face may turn, as on a first round)
-        return g, group, forced, 0.0
+    if not steps:  # nothing to reduce (every face may turn, as on a first round)
+        return g, np.arange(g.u.size, dtype=np.int64), np.zeros(g.u.size, dtype=bool), 0.0
+    # Back from the final edges: group = final edge of each original one (or -1),
+    # forced = taken on some pass (itself or the run it was merged into).
+    group = np.arange(u.size, dtype=np.int64)
+    forced = np.zeros(u.size, dtype=bool)
+    for new_edge, taken in reversed(steps):
+        if group.size:
+            alive_e = new_edge >= 0
+            at = np.maximum(new_edge, 0)
+            forced = alive_e & forced[at]
+            group = np.where(alive_e, group[at], -1)
+        else:  # every edge went (or was forced) on this pass
+            forced = np.zeros(new_edge.size, dtype=bool)
+            group = np.full(new_edge.size, -1, dtype=np.int64)
+        if taken is not None:
+            forced |= taken
 
     deg = _edge_degrees(n, u, v)
     alive = ((deg > 0) | odd) & ~free

@@ -210,6 +210,33 @@ def test_series_reduction_keeps_the_optimum(instance, no_y_density, seed):
         assert evaluate(problem, reduced.split)[0] == pytest.approx(plain.objective)
 
 
+@pytest.mark.parametrize("length", [1, 2, 5])
+def test_series_reduction_that_removes_every_edge(length):
+    """A path between two odd nodes: its leaves take every edge, none is left to match."""
+    from fem_adapt.stripgraph import StripGraph
+    from fem_adapt.tjoin import min_tjoin
+
+    n = length + 2  # the path's nodes and the (unused) boundary node, last
+    odd = np.zeros(n, dtype=bool)
+    odd[[0, length]] = True
+    g = StripGraph(
+        n_nodes=n,
+        u=np.arange(length),
+        v=np.arange(1, length + 1),
+        weight=np.arange(1.0, length + 1),
+        label=np.arange(length),
+        face=np.zeros(length, dtype=np.int64),
+        odd=odd,
+        node_face=np.zeros(n, dtype=np.int64),
+    )
+    used, value, info = min_tjoin(g, reduce=True)
+    assert info["reduced_edges"] == 0
+    assert np.array_equal(np.sort(used), np.arange(length))
+    assert value == length * (length + 1) / 2
+    plain, plain_value, _ = min_tjoin(g, reduce=False)
+    assert np.array_equal(np.sort(plain), np.arange(length)) and plain_value == value
+
+
 def test_series_reduction_shrinks_strip_graphs_without_turns():
     """On a grid where y may go only into a few faces, runs vanish from the graph."""
     m = grid(60, 60)
