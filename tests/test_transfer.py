@@ -208,23 +208,19 @@ def test_transfer_errors(jittered, cases):
         transfer_plan(r, CellBasis(grid(2, 2), ElementQuad1()))
 
 
-def test_transfer_scales_linearly():
-    # No global point search: building the plan for 1.6e5 children takes well under
-    # a second (scikit-fem's probes would build an all-candidates matrix).
-    import time
-
+def test_transfer_of_a_large_refinement_is_exact():
+    # No global point search (scikit-fem's probes would build an all-candidates
+    # matrix for these 1.6e5 children); its time is in bench/, not here. Several
+    # chunks of points: the chunk boundaries must not show.
     mesh = grid(200, 200)
     r = refine(mesh, np.arange(mesh.facets.shape[1]))
     old_b = CellBasis(mesh, ElementQuad1())
-    start = time.perf_counter()
     plan = transfer_plan(r, old_b)
-    elapsed = time.perf_counter() - start
     u = plan.apply(mesh.p[0])
     np.testing.assert_allclose(u, r.mesh.p[0], atol=1e-14)
-    assert elapsed < 3.0
 
 
-def test_stable_refinement_transfer_uses_the_region_faces():
+def test_stable_refinement_transfer_uses_the_region_faces(monkeypatch):
     # Opened y-regions become their parent's 2 x 2 grid: those children straddle the
     # region's three faces, and only the candidates make the transfer nodal.
     from fem_adapt.adapt import _region_candidates
@@ -248,6 +244,14 @@ def test_stable_refinement_transfer_uses_the_region_faces():
     expected = old_b.probes(new_b.doflocs) @ u
     got = transfer_plan(r, old_b, new_b, candidates=candidates).apply(u)
     assert np.abs(got - expected).max() < 1e-11
+    # The plan is built in chunks of points (vertex and edge DOFs mixed, relocated
+    # points among them): any chunk size gives the same matrix.
+    import fem_adapt.transfer as transfer_module
+
+    whole = transfer_plan(r, old_b, new_b, candidates=candidates).matrix
+    monkeypatch.setattr(transfer_module, "_CHUNK", 7)
+    chunked = transfer_plan(r, old_b, new_b, candidates=candidates).matrix
+    assert (whole != chunked).nnz == 0
     # Without them, points outside the parent are extrapolated: wrong.
     assert np.abs(transfer_plan(r, old_b, new_b).apply(u) - expected).max() > 1e-2
     with pytest.raises(InvalidProblemError, match="candidates"):
