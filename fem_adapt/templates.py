@@ -462,24 +462,32 @@ def _exclusive_cumsum(counts: np.ndarray) -> np.ndarray:
 
 
 def _facet_ranks(
-    lo_all: np.ndarray, hi_all: np.ndarray, n_vertices: int, q_lo: np.ndarray, q_hi: np.ndarray
+    lo_all: np.ndarray,
+    hi_all: np.ndarray,
+    n_vertices: int,
+    q_lo: np.ndarray,
+    q_hi: np.ndarray,
+    start: np.ndarray | None = None,
 ) -> np.ndarray:
     """Index of edges ``(q_lo, q_hi)`` in the lexicographic list of all edges ``(lo_all, hi_all)``.
 
     skfem numbers facets by sorting the vertex pairs, so this is the output facet id.
     Sorting every output edge would cost a full sort; instead count edges per lower
     vertex (linear) and sort only the edges whose lower vertex some query shares.
+    ``start``: the number of distinct edges below each lower vertex, when the
+    lists hold edges more than once (then the caller knows it); by default each
+    edge is listed once.
     """
-    count = np.bincount(lo_all, minlength=n_vertices)
-    start = _exclusive_cumsum(count)
+    if start is None:
+        start = _exclusive_cumsum(np.bincount(lo_all, minlength=n_vertices))
     mark = np.zeros(n_vertices, dtype=bool)
     mark[q_lo] = True
     sel = mark[lo_all]
-    keys = np.sort(lo_all[sel] * n_vertices + hi_all[sel])
+    keys = np.unique(lo_all[sel] * n_vertices + hi_all[sel])
     q = q_lo * n_vertices + q_hi
     pos = np.searchsorted(keys, q)
-    if not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], q):
-        raise AssertionError("boundary sub-edge missing from the output edges")
+    if keys.size == 0 or not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], q):
+        raise AssertionError("a looked-up pair is not an edge of the mesh")
     return start[q_lo] + pos - np.searchsorted(keys, q_lo * n_vertices)
 
 
@@ -818,18 +826,15 @@ def facet_ids(
     )
     if np.any(twice % 2):
         raise AssertionError("boundary_pairs is not the boundary of the mesh")
-    start = _exclusive_cumsum(twice // 2)
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    q_lo, q_hi = pairs.min(axis=1), pairs.max(axis=1)
-    mark = np.zeros(n_vertices, dtype=bool)
-    mark[q_lo] = True
-    sel = mark[lo_all]
-    keys = np.unique(lo_all[sel] * n_vertices + hi_all[sel])
-    q = q_lo * n_vertices + q_hi
-    pos = np.searchsorted(keys, q)
-    if keys.size == 0 or not np.array_equal(keys[np.minimum(pos, len(keys) - 1)], q):
-        raise AssertionError("a looked-up pair is not an edge of the mesh")
-    return start[q_lo] + pos - np.searchsorted(keys, q_lo * n_vertices)
+    return _facet_ranks(
+        lo_all,
+        hi_all,
+        n_vertices,
+        pairs.min(axis=1),
+        pairs.max(axis=1),
+        start=_exclusive_cumsum(twice // 2),
+    )
 
 
 def _map_boundaries(
