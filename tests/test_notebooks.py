@@ -1,0 +1,58 @@
+"""The notebooks are examples, so they are tests: every code cell runs, in order.
+
+Cells are executed in one namespace (as a kernel would) without Jupyter, on
+matplotlib's Agg backend; the test then checks what the notebook shows.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
+
+
+def run_notebook(path: Path) -> dict:
+    """Execute the code cells of ``path``; returns the namespace they leave."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells = json.loads(path.read_text(encoding="utf-8"))["cells"]
+    namespace: dict = {"__name__": "__notebook__"}
+    for k, cell in enumerate(cells):
+        if cell["cell_type"] != "code":
+            continue
+        source = "".join(cell["source"])
+        exec(compile(source, f"{path.name}, cell {k}", "exec"), namespace)  # noqa: S102
+    plt.close("all")
+    return namespace
+
+
+def test_every_notebook_is_listed():
+    assert sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")) == ["lshape.ipynb"]
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_lshape_notebook_runs_and_shows_the_rates():
+    from fem_adapt.adapt import convergence_rate
+
+    ns = run_notebook(NOTEBOOKS / "lshape.ipynb")
+    runs = ns["runs"]
+    assert set(runs) == {"adaptive Q1", "uniform Q1", "adaptive Q1, stable", "adaptive Q2"}
+
+    def rate(label):
+        r = runs[label]
+        return convergence_rate(r.column("dofs"), r.column("error"))
+
+    # The rates the notebook prints, against the theory (issue 4's bands).
+    assert rate("adaptive Q1") >= 0.45
+    assert rate("adaptive Q1, stable") >= 0.45
+    assert rate("uniform Q1") <= 0.36
+    assert rate("adaptive Q2") >= 0.9
+    # Its last cell drew the adaptive mesh, refined towards the corner.
+    mesh = runs["adaptive Q1"].mesh
+    assert mesh.t.shape[1] > runs["uniform Q1"].rows[0]["elements"]
