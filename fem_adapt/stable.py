@@ -829,9 +829,11 @@ _MU_GRID = 4.0
 #: to PyMatching, solve by solve).
 _SESSION_SCALE = 16
 #: Lagrangian ascent: first step factor, and iterations without a rise of the
-#: rounded bound after which a node stops and branches.
+#: rounded bound after which a node stops and branches. (12 spent a quarter of a
+#: 5e5-face adaptive L-shape round's 14.5 s on a plateau at the optimum; 8 gives
+#: the same root bounds on circle fronts of 1.2e4 to 1.1e5 faces, 4 does not.)
 _THETA0 = 2.0
-_PATIENCE = 12
+_PATIENCE = 8
 
 
 @dataclass(frozen=True, eq=False)
