@@ -238,7 +238,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="up to 1e5 elements")
     parser.add_argument("--max-elements", type=float, default=2e6)
-    parser.add_argument("--stable-max", type=float, default=2.5e5, help="stable runs up to this")
+    parser.add_argument("--stable-max", type=float, default=1e6, help="stable runs up to this")
     parser.add_argument(
         "--replay-max", type=float, default=1.1e6, help="replay rounds up to this many elements"
     )

@@ -4,19 +4,26 @@ Run ``python bench/bench_stable.py`` (``--quick`` for sizes up to 1e5). Each rou
 refines the same fixed region (S re-evaluated on the refined mesh), times a full
 stable round (formulate + solve + apply) and a full simple round on the same mesh
 side by side (alternating, twice when under 10 s, the minimum kept), and, up to
-2e4 quads, the stable MIP on the same problem. Writes ``bench/RESULTS_stable.md``.
+2e4 quads, the stable MIP on the same problem. Then the same for the rounds of
+the adaptive L-shape loop with the stable refinement (Q1, Doerfler 0.5,
+anisotropic marks; each round's mesh, S and y-regions as the loop had them).
+Writes ``bench/RESULTS_stable.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # for cases/
+
 from fem_adapt import formulate, quad_topology, solve
+from fem_adapt.errors import SolverError
 from fem_adapt.meshes import grid
 from fem_adapt.stable import apply_stable, formulate_stable, solve_stable_milp, solve_stable_tjoin
 from fem_adapt.templates import apply_refinement
@@ -36,73 +43,107 @@ def circle_rim(topo):
     return inside[topo.edges[0]] != inside[topo.edges[1]]
 
 
+def measure(name, k, mesh, split, history, regions, c, milp_limit, rows):
+    """One stable round of ``mesh`` (S = ``split``, a mask or a function of the
+    topology) against a simple round of the same mesh; appends a row and
+    returns the stable round's output."""
+    select = split if callable(split) else (lambda topo: split)
+    stable_s, solve_s, simple_s = [], [], []
+    # Stable and simple rounds alternate, twice when they are quick, and the
+    # minimum of each is kept: on this VM the first large allocations of a
+    # round page-fault (the same quad_topology call takes 2.0 s, then 0.7 s
+    # at 1e6 faces), which would otherwise fall on whichever runs first.
+    for _ in range(2):
+        t0 = time.perf_counter()
+        topo = quad_topology(mesh.p, mesh.t, check=history is None)
+        problem = formulate_stable(topo, select(topo), c=c, history=history, regions=regions)
+        t1 = time.perf_counter()
+        sol = solve_stable_tjoin(problem, time_limit=60.0)
+        t2 = time.perf_counter()
+        out = apply_stable(mesh, sol, history=history)
+        t3 = time.perf_counter()
+        # A simple round (Problem 6) of the same mesh and S, timed the same way.
+        s0 = time.perf_counter()
+        topo_s = quad_topology(mesh.p, mesh.t, check=history is None)
+        simple = solve(formulate(topo_s, select(topo_s), c=c), "tjoin")
+        apply_refinement(mesh, simple, history=history)
+        s1 = time.perf_counter()
+        stable_s.append(t3 - t0)
+        solve_s.append(t2 - t1)
+        simple_s.append(s1 - s0)
+        if t3 - t0 > 10.0:
+            break
+    row = {
+        "case": name,
+        "round": k,
+        "quads": topo.n_faces,
+        "regions": problem.n_regions,
+        "opened": int(sol.opened.sum()),
+        "nodes": sol.nodes,
+        "root_bound": sol.info.get("root_bound", float("nan")),
+        "optimal": sol.optimal,
+        "gap": sol.gap,
+        "stable_s": min(stable_s),
+        "solve_s": min(solve_s),
+        "simple_s": min(simple_s),
+        "ratio": min(stable_s) / min(simple_s),
+        "objective": sol.objective,
+        "faces_out": out.mesh.t.shape[1],
+        "y": sol.n_y,
+        "milp_s": None,
+        "milp_obj": None,
+    }
+    if milp_limit and topo.n_faces <= 20000:
+        try:
+            ref = solve_stable_milp(problem, time_limit=milp_limit)
+            row["milp_s"] = ref.seconds if ref.optimal else float("inf")
+            row["milp_obj"] = ref.objective
+        except SolverError:  # HiGHS found no refinement at all within the limit
+            row["milp_s"] = float("inf")
+    rows.append(row)
+    print(
+        f"{name} round {k}: {topo.n_faces} quads, stable {row['stable_s']:.3f} s, "
+        f"simple {row['simple_s']:.3f} s, nodes {sol.nodes}",
+        flush=True,
+    )
+    return out
+
+
 def run(name, n, select, rounds, c, milp_limit, rows):
     mesh = grid(n, n)
     history, regions = None, None
     for k in range(1, rounds + 1):
-        stable_s, solve_s, simple_s = [], [], []
-        # Stable and simple rounds alternate, twice when they are quick, and the
-        # minimum of each is kept: on this VM the first large allocations of a
-        # round page-fault (the same quad_topology call takes 2.0 s, then 0.7 s
-        # at 1e6 faces), which would otherwise fall on whichever runs first.
-        for _ in range(2):
-            t0 = time.perf_counter()
-            topo = quad_topology(mesh.p, mesh.t)
-            split = select(topo)
-            problem = formulate_stable(topo, split, c=c, history=history, regions=regions)
-            t1 = time.perf_counter()
-            sol = solve_stable_tjoin(problem, time_limit=60.0)
-            t2 = time.perf_counter()
-            out = apply_stable(mesh, sol, history=history)
-            t3 = time.perf_counter()
-            # A simple round of the same mesh and S, timed the same way.
-            s0 = time.perf_counter()
-            topo_s = quad_topology(mesh.p, mesh.t)
-            simple = solve(formulate(topo_s, select(topo_s), c=c), "tjoin")
-            apply_refinement(mesh, simple, history=history)
-            s1 = time.perf_counter()
-            stable_s.append(t3 - t0)
-            solve_s.append(t2 - t1)
-            simple_s.append(s1 - s0)
-            if t3 - t0 > 10.0:
-                break
-        row = {
-            "case": name,
-            "round": k,
-            "quads": topo.n_faces,
-            "regions": problem.n_regions,
-            "opened": int(sol.opened.sum()),
-            "nodes": sol.nodes,
-            "root_bound": sol.info.get("root_bound", float("nan")),
-            "optimal": sol.optimal,
-            "gap": sol.gap,
-            "stable_s": min(stable_s),
-            "solve_s": min(solve_s),
-            "simple_s": min(simple_s),
-            "ratio": min(stable_s) / min(simple_s),
-            "objective": sol.objective,
-            "faces_out": out.mesh.t.shape[1],
-            "y": sol.n_y,
-            "milp_s": None,
-            "milp_obj": None,
-        }
-        if milp_limit and topo.n_faces <= 20000:
-            ref = solve_stable_milp(problem, time_limit=milp_limit)
-            row["milp_s"] = ref.seconds if ref.optimal else float("inf")
-            row["milp_obj"] = ref.objective
-        rows.append(row)
-        print(
-            f"{name} round {k}: {topo.n_faces} quads, stable {row['stable_s']:.3f} s, "
-            f"simple {row['simple_s']:.3f} s, nodes {sol.nodes}",
-            flush=True,
-        )
+        out = measure(name, k, mesh, select, history, regions, c, milp_limit, rows)
         mesh, history, regions = out.mesh, out.history, out.regions
+
+
+def adaptive_rounds(max_elements, c, milp_limit, rows):
+    """The stable rounds of the adaptive L-shape loop (Q1, Doerfler 0.5, anisotropic
+    marks): each round's mesh, S and y-regions as the loop had them."""
+    from cases.lshape import make_case
+    from fem_adapt.adapt import adapt, stable_refiner
+
+    kept = []
+    step = stable_refiner(c)
+
+    def recording(mesh, split, history, round, previous=None):  # noqa: A002
+        if mesh.t.shape[1] >= 10_000:
+            kept.append((round, mesh, split, history, getattr(previous, "regions", None)))
+        return step(mesh, split, history, round, previous)
+
+    case = make_case("Q1", n=8)
+    adapt(case.problem, case.mesh, rounds=60, max_elements=max_elements, refine=recording)
+    for k, mesh, split, history, regions in kept:
+        measure("L-shape adaptive", k, mesh, split, history, regions, c, milp_limit, rows)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--milp-limit", type=float, default=60.0)
+    ap.add_argument(
+        "--adaptive-max", type=float, default=1e6, help="adaptive L-shape rounds up to this"
+    )
     ap.add_argument("--out", type=Path, default=HERE / "RESULTS_stable.md")
     args = ap.parse_args(argv)
     solve(formulate(grid(4, 4), [0], c=1.0), "tjoin")  # warm up imports
@@ -113,6 +154,7 @@ def main(argv=None) -> int:
     run("grid 100x100 circle rim", 100, circle_rim, 3, 1.0, args.milp_limit, rows)
     if not args.quick:
         run("grid 316x316 circle rim", 316, circle_rim, 3, 1.0, args.milp_limit, rows)
+    adaptive_rounds(1e5 if args.quick else args.adaptive_max, 1.0, args.milp_limit, rows)
     header = (
         "| case | round | quads | y-regions | opened | B&B nodes | root bound | optimal (gap) | "
         "stable round s | of which solve s | simple round s | stable/simple | "
@@ -141,7 +183,9 @@ def main(argv=None) -> int:
         f"`python bench/bench_stable.py` on {platform.machine()}, Python "
         f"{platform.python_version()}, {time.strftime('%Y-%m-%d')}. c = 1. 'segment': the "
         "bottom boundary edges with 0.3 < x < 0.6, re-evaluated each round; 'circle rim': "
-        "the edges crossing a fixed circle. Stable and simple rounds run on the same mesh "
+        "the edges crossing a fixed circle; 'L-shape adaptive': the rounds of the adaptive "
+        "Q1 loop with the stable refinement (each round's mesh, S and y-regions as the loop "
+        "had them). Stable and simple (Problem 6) rounds run on the same mesh and S "
         "in turn, twice when the stable round takes under 10 s, and the minimum of each "
         "is kept (the first large allocations of a round page-fault on this VM); "
         "the MIP (HiGHS, gap 0, "
