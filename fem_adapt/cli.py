@@ -213,7 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive,
         default=60.0,
         metavar="SECONDS",
-        help="time limit of the milp solver (default 60)",
+        help="time limit of the milp solver and of the stable branch and bound, per round "
+        "(default 60); on the limit the best refinement found is written, with its bound and "
+        "gap in the statistics",
     )
     refine.add_argument(
         "--stats-json", metavar="FILE", help="also write the statistics as JSON to FILE"

@@ -16,6 +16,7 @@ from fem_adapt import formulate, mesh_report, quad_topology, solve, validate_ref
 from fem_adapt.cli import main
 from fem_adapt.io import read_mesh
 from fem_adapt.meshes import annulus, grid, jittered_grid
+from fem_adapt.solution import relative_gap
 from fem_adapt.stable import (
     FROZEN,
     OPEN,
@@ -133,6 +134,21 @@ def test_lagrangian_bound_closes_the_gap_of_a_dense_front(c):
     assert plain.bound < fast.objective - 1
     assert plain.bound < fast.info["root_bound"] <= fast.objective + 1e-9
     assert fast.objective - fast.info["root_bound"] < 0.5 * (fast.objective - plain.bound)
+
+
+def test_a_limited_search_returns_its_incumbent_and_a_valid_bound():
+    """On its node limit the branch and bound stops with a true refinement (not better
+    than the optimum) and a bound that the optimum does not undercut."""
+    problem = _circle_front_problem(20, 1.0, 3)
+    full = solve_stable_tjoin(problem)
+    limited = solve_stable_tjoin(problem, node_limit=3)
+    assert full.optimal and not limited.optimal
+    assert limited.nodes <= 3 < full.nodes
+    assert limited.bound <= full.objective <= limited.objective
+    assert limited.bound < limited.objective
+    assert limited.gap == pytest.approx(relative_gap(limited.objective, limited.bound))
+    value, _ = evaluate_stable(problem, limited.split, limited.opened, limited.grid_x)
+    assert value == pytest.approx(limited.objective)
 
 
 def _reference_tjoin(g, weight, odd):
