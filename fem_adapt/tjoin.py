@@ -808,7 +808,9 @@ class TJoinCache:
         self.odd[self.g.boundary_node] = False
         self.used = used.copy()
 
-    def _part(self, changed: np.ndarray, weight: np.ndarray, odd: np.ndarray) -> tuple:
+    def _part(
+        self, changed: np.ndarray, weight: np.ndarray, odd: np.ndarray, localize: bool = True
+    ) -> tuple:
         """The components ``changed`` (mask) as a session of their own."""
         g = self.g
         edges = np.flatnonzero(changed[self.edge_comp])
@@ -828,7 +830,7 @@ class TJoinCache:
             node_face=g.node_face[nodes],
         )
         self.builds += 1
-        return edges, nodes, TJoinSession(sub, self.q)
+        return edges, nodes, TJoinSession(sub, self.q, localize=localize)
 
     def solve(self, weight: np.ndarray, odd: np.ndarray) -> np.ndarray:
         """A (K,) bool mask of a minimum T-join's edges; as :meth:`TJoinSession.solve`."""
@@ -848,7 +850,9 @@ class TJoinCache:
             if c not in self.sessions:
                 one = np.zeros(self.n_comp, dtype=bool)
                 one[c] = True
-                self.sessions[c] = self._part(one, weight, odd)
+                # The whole component: a ball around its T escaped on L-shape rounds
+                # (and was built again twice as wide) more often than not.
+                self.sessions[c] = self._part(one, weight, odd, localize=False)
             parts.append(self.sessions[c])
         small = changed & (self.size < self.large)
         if small.any():
