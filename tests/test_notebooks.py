@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
@@ -53,6 +54,10 @@ def test_lshape_notebook_runs_and_shows_the_rates():
     assert rate("adaptive Q1, stable") >= 0.45
     assert rate("uniform Q1") <= 0.36
     assert rate("adaptive Q2") >= 0.9
-    # Its last cell drew the adaptive mesh, refined towards the corner.
+    # The mesh its last cell draws is refined towards the re-entrant corner: cells
+    # beside it are typically a hundred times smaller than cells away from it.
     mesh = runs["adaptive Q1"].mesh
-    assert mesh.t.shape[1] > runs["uniform Q1"].rows[0]["elements"]
+    x, y = mesh.p[:, mesh.t]  # (4, M) each
+    area = 0.5 * np.abs((x * np.roll(y, -1, axis=0) - np.roll(x, -1, axis=0) * y).sum(axis=0))
+    dist = np.hypot(x.mean(axis=0), y.mean(axis=0))
+    assert np.median(area[dist < 0.05]) < 0.01 * np.median(area[dist > 0.5])
