@@ -46,7 +46,14 @@ from .formulation import RefinementProblem, formulate, indicators
 from .milp import RowBuilder
 from .solution import relative_gap, solution_summary
 from .stripgraph import TURN, StripGraph
-from .tjoin import TJoinCache, _integer_scale, _Unmatchable, fresh_tjoin, min_tjoin
+from .tjoin import (
+    TJoinCache,
+    WholeGraph,
+    _integer_scale,
+    _Unmatchable,
+    fresh_tjoin,
+    min_tjoin,
+)
 from .topology import QuadTopology
 from .transfer import _pull_back
 
@@ -834,6 +841,11 @@ _SESSION_SCALE = 16
 #: the same root bounds on circle fronts of 1.2e4 to 1.1e5 faces, 4 does not.)
 _THETA0 = 2.0
 _PATIENCE = 8
+#: Patience once the incumbent is at most ``_CLOSE_UNITS`` cost units above the
+#: rounded bound: there a few branch nodes close the gap for less than the
+#: ascent's last steps.
+_CLOSE_PATIENCE = 4
+_CLOSE_UNITS = 8
 
 
 @dataclass(frozen=True, eq=False)
@@ -1067,10 +1079,38 @@ class _Search:
         loops = self.loops[weight[self.loops] < 0]
         links = self.links
         w = weight if self.loops.size == 0 else weight[links]
-        if self.use_session and (self.seed is not None or np.any(w == 0)):
-            # From the second solve on (most searches end after the first), or for
-            # zero weights (min_tjoin would round them up): one matching solver,
-            # re-solving only what changed since the last solve.
+        g = self.link_graph
+        first = (
+            self.seed is None
+            and self.session is None
+            and self.loops.size == 0
+            and np.all(w > 0)
+            and np.all(np.isfinite(w))
+        )
+        if first:
+            # The common first solve (most searches end there): the graph as it is,
+            # on a ball around T. Where T is too dense for a ball, a session's
+            # cache matches the whole graph as well, component by component, and
+            # keeps those solvers for the rest of the search.
+            try:
+                used, _, _ = min_tjoin(
+                    dataclasses.replace(g, weight=w, odd=odd),
+                    backend=self.backend,
+                    whole=not self.use_session,
+                )
+            except WholeGraph:
+                pass
+            else:
+                in_join = np.zeros(links.size, dtype=bool)
+                in_join[used] = True
+                self.seed = (w.copy(), odd.copy(), in_join)
+                return used
+        if self.use_session and (
+            first or self.session is not None or self.seed is not None or np.any(w == 0)
+        ):
+            # Later solves, a dense first one, or zero weights (min_tjoin would
+            # round them up): one matching solver per large component, re-solving
+            # only what changed since the last solve.
             if self.session is None:
                 self.session = TJoinCache(
                     dataclasses.replace(self.link_graph, weight=self.g.weight[links]), self.scale
@@ -1082,15 +1122,6 @@ class _Search:
                 return np.concatenate([links[used], loops])
             except ValueError:
                 self.use_session = False  # weights off the session's grid: solve afresh
-        g = self.link_graph
-        if self.loops.size == 0 and np.all(w > 0) and np.all(np.isfinite(w)):
-            # The common first solve: the graph as it is (no copies of a million edges).
-            used, _, _ = min_tjoin(dataclasses.replace(g, weight=w, odd=odd), backend=self.backend)
-            if self.seed is None:
-                in_join = np.zeros(links.size, dtype=bool)
-                in_join[used] = True
-                self.seed = (w.copy(), odd.copy(), in_join)
-            return used
         in_join = fresh_tjoin(g, w, odd, self.backend)
         if self.seed is None:
             self.seed = (w.copy(), odd.copy(), in_join.copy())
@@ -1165,6 +1196,7 @@ def _lagrange(
     first: _Relaxed | None = None,
     rounded=float,
     patience: int | None = None,
+    close: float = 0.0,
 ) -> tuple[float, np.ndarray, _Relaxed]:
     """Best Lagrangian bound of a node by projected subgradient steps (Polyak).
 
@@ -1173,7 +1205,8 @@ def _lagrange(
     ``first``, when given, is the relaxation at ``mu`` already solved;
     ``rounded`` rounds a bound up to the next attainable cost; the steps stop
     after ``patience`` (default ``_PATIENCE``) iterations without a rise of the
-    rounded bound. Three steps without a rise of the bound halve the step and
+    rounded bound, or after ``_CLOSE_PATIENCE`` once the incumbent is at most
+    ``close`` above the rounded bound. Three steps without a rise of the bound halve the step and
     return to the best multipliers (Held-Karp). Returns the best bound, its
     multipliers (on the ``_MU_GRID``) and its relaxation.
     """
@@ -1195,11 +1228,19 @@ def _lagrange(
                 last_gain = it
             best_bound, best_mu, best = out.bound, mu, out
         log.debug(
-            "lagrange %d: bound %.4f, best %.4f, upper %.4f", it, out.bound, best_bound, upper
+            "lagrange %d: bound %.4f, best %.4f, upper %.4f, %d touched",
+            it,
+            out.bound,
+            best_bound,
+            upper,
+            int(out.touched.sum()),
         )
         if rounded(best_bound) >= upper - 1e-9:
             break
-        if it - last_gain >= (_PATIENCE if patience is None else patience):
+        wait = _PATIENCE if patience is None else patience
+        if upper - rounded(best_bound) <= close + 1e-9:
+            wait = min(wait, _CLOSE_PATIENCE)
+        if it - last_gain >= wait:
             break  # a plateau: branching gains more than further steps
         s = out.subgradient
         s = np.where((mu_cont <= 0) & (s < 0), 0.0, s)
@@ -1389,6 +1430,7 @@ def solve_stable_tjoin(
                 on_feasible,
                 first=root_out if root and np.array_equal(state, root_state) else None,
                 rounded=rounded,
+                close=_CLOSE_UNITS / unit if np.isfinite(unit) else 0.0,
             )
             nodes += 1
         except _Unmatchable:

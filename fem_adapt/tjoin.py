@@ -395,6 +395,7 @@ def min_tjoin(
     localize: bool = True,
     radius: float | None = None,
     reduce: bool | str = "auto",
+    whole: bool = True,
 ) -> tuple[np.ndarray, float, dict]:
     """Minimum T-join of a strip graph with non-negative weights.
 
@@ -403,6 +404,11 @@ def min_tjoin(
     g : StripGraph
     backend, localize, radius, reduce
         As for :func:`solve_tjoin`.
+    whole : bool
+        Whether a localized solve may end on the whole graph (when T is too
+        dense for a ball, or the ball escaped and is already large); False
+        raises :class:`WholeGraph` there instead, for a caller that matches
+        the whole graph better its own way.
 
     Returns
     -------
@@ -417,6 +423,8 @@ def min_tjoin(
     ------
     _Unmatchable
         Carrying the faces (``g.node_face``) of odd components without a free node.
+    WholeGraph
+        With ``whole=False``, before a solve on the whole graph.
     """
     if backend not in BACKENDS:
         raise InvalidProblemError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -467,6 +475,8 @@ def min_tjoin(
                 inside[:] = True
         else:
             inside = np.ones(g.n_nodes, dtype=bool)
+        if not localize and not whole:
+            raise WholeGraph
         inside[g.boundary_node] = False
         sub = _Subgraph(g, inside)
         local = np.full(g.n_nodes, -1, dtype=np.int64)
@@ -876,6 +886,10 @@ class TJoinCache:
 class _Unmatchable(Exception):
     def __init__(self, faces: np.ndarray):
         self.faces = faces
+
+
+class WholeGraph(Exception):  # noqa: N818 - a signal, not an error
+    """:func:`min_tjoin` with ``whole=False`` would have matched the whole graph."""
 
 
 def solve_tjoin(

@@ -365,3 +365,26 @@ def test_mandatory_and_forbidden_edge():
 def test_bad_problem_input(kwargs, match):
     with pytest.raises(InvalidProblemError, match=match):
         formulate(grid(2, 2), **kwargs)
+
+
+def test_min_tjoin_whole_false_signals_a_dense_t_and_agrees_otherwise():
+    """``whole=False`` raises WholeGraph where T is too dense for a ball (the
+    stable search then matches per component) and gives the same optimum where
+    a ball certifies it."""
+    from fem_adapt.stripgraph import strip_graph
+    from fem_adapt.tjoin import WholeGraph, min_tjoin
+
+    m = grid(40, 40)
+    topo = quad_topology(m.p, m.t)
+    rng = np.random.default_rng(5)
+    dense = formulate(topo, rng.random(topo.n_edges) < 0.2, c=1.0)
+    with pytest.raises(WholeGraph):
+        min_tjoin(strip_graph(dense), whole=False)
+    _, _, info = min_tjoin(strip_graph(dense))
+    assert info["subgraph_nodes"] == info["graph_nodes"] - 1  # it did match everything
+    sparse = formulate(topo, [int(topo.face_edges[0, 820])], c=1.0)
+    g = strip_graph(sparse)
+    used, value, info = min_tjoin(g, whole=False)
+    assert info["subgraph_nodes"] < 0.1 * g.n_nodes
+    _, plain_value, _ = min_tjoin(g, localize=False)
+    assert value == plain_value
