@@ -1081,11 +1081,7 @@ class _Search:
         w = weight if self.loops.size == 0 else weight[links]
         g = self.link_graph
         first = (
-            self.seed is None
-            and self.session is None
-            and self.loops.size == 0
-            and np.all(w > 0)
-            and np.all(np.isfinite(w))
+            self.seed is None and self.session is None and np.all(w > 0) and np.all(np.isfinite(w))
         )
         if first:
             # The common first solve (most searches end there): the graph as it is,
@@ -1104,7 +1100,7 @@ class _Search:
                 in_join = np.zeros(links.size, dtype=bool)
                 in_join[used] = True
                 self.seed = (w.copy(), odd.copy(), in_join)
-                return used
+                return used if self.loops.size == 0 else np.concatenate([links[used], loops])
         if self.use_session and (
             first or self.session is not None or self.seed is not None or np.any(w == 0)
         ):
