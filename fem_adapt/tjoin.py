@@ -56,6 +56,11 @@ _ESCAPED_WHOLE = 0.1
 # dense on L-shape rounds escapes (strips through faces where no y may turn are
 # long), and the escaped ball costs a fifth of the whole solve on top.
 _DENSE_WHOLE = 0.12
+# With ``min_tjoin(whole=False)`` a first ball larger than this fraction of the
+# graph is not tried: the caller's own whole-graph solve (kept for later
+# solves) costs little more, and a ball that large that escapes is wasted
+# (1.5 s of an 8.3e5-quad stable round's 11.6% ball).
+_DENSE_CALLER = 0.05
 
 # ``reduce="auto"`` contracts the graph when this share of its nodes has degree <= 2.
 _REDUCE_FRACTION = 0.5
@@ -469,7 +474,8 @@ def min_tjoin(
         if localize:
             dist = dijkstra(graph, directed=False, indices=odd, limit=r, min_only=True)
             inside = np.isfinite(dist)
-            if inside.sum() > (0.4 if rounds > 1 else _DENSE_WHOLE) * g.n_nodes:
+            dense = _DENSE_WHOLE if whole else _DENSE_CALLER
+            if inside.sum() > (0.4 if rounds > 1 else dense) * g.n_nodes:
                 # Most of the graph already: one solve of all of it beats more doublings.
                 localize = False
                 inside[:] = True
