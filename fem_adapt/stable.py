@@ -826,6 +826,14 @@ def _propagate(problem: StableProblem, state: np.ndarray) -> np.ndarray | None:
         state = new
 
 
+def _must_split(problem: StableProblem, state: np.ndarray) -> np.ndarray:
+    """(R,) mask: regions with one of their nine edges split by S or by an opened
+    region's long edges (such a region cannot freeze)."""
+    split = problem.base.mandatory.copy()
+    split[problem.region_edges[state == OPEN][:, [LONG1, LONG2]].ravel()] = True
+    return split[problem.region_edges].any(axis=1)
+
+
 _INNER_SLOTS = [S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1]
 #: Lagrangian pairs per region: its six inner slots and its grid's two X edges.
 _PAIRS = len(_INNER_SLOTS) + 2
@@ -845,6 +853,10 @@ _PATIENCE = 8
 #: rounded bound: there a few branch nodes close the gap for less than the
 #: ascent's last steps.
 _CLOSE_PATIENCE = 4
+#: A step after which the bound fell (it overshot) shrinks the next ones by this
+#: factor: on adaptive L-shape rounds the ascent zig-zagged between solutions
+#: that break the rules and ones with slack, the bound falling every other step.
+_DROP_DECAY = 0.7
 _CLOSE_UNITS = 8
 
 
@@ -1202,15 +1214,18 @@ def _lagrange(
     ``rounded`` rounds a bound up to the next attainable cost; the steps stop
     after ``patience`` (default ``_PATIENCE``) iterations without a rise of the
     rounded bound, or after ``_CLOSE_PATIENCE`` once the incumbent is at most
-    ``close`` above the rounded bound. Three steps without a rise of the bound halve the step and
-    return to the best multipliers (Held-Karp). Returns the best bound, its
-    multipliers (on the ``_MU_GRID``) and its relaxation.
+    ``close`` above the rounded bound. Three steps without a rise of the best
+    bound halve the step and return to the best multipliers (Held-Karp); a
+    step after which the bound fell shrinks the step by ``_DROP_DECAY``.
+    Returns the best bound, its multipliers (on the ``_MU_GRID``) and its
+    relaxation.
     """
     best_bound, best_mu, best = -np.inf, mu, None
     theta = _THETA0
     last_gain = 0  # iteration of the last rise of the rounded bound
     last_rise = 0  # iteration of the last rise of the bound (or of the last step cut)
     mu_cont = mu.astype(float)
+    prev_bound = None
     for it in range(iterations):
         if it == 0 and first is not None:
             out = first
@@ -1249,6 +1264,9 @@ def _lagrange(
         # shorter than the grid still add up instead of rounding to nothing.
         mu_cont = np.maximum(0.0, mu_cont + theta * gap / norm * s)
         mu = np.round(mu_cont * _MU_GRID) / _MU_GRID
+        if prev_bound is not None and out.bound < prev_bound - 1e-9:
+            theta *= _DROP_DECAY
+        prev_bound = out.bound
         if it - last_rise >= 3:
             # Held-Karp: a stall halves the step and goes back to the best multipliers.
             # (A fixed decay instead left the bound of a 100 x 100 circle front 1%
@@ -1267,19 +1285,36 @@ def _dive(search: _Search, state, out, fix, mu, on_feasible, steps: int) -> int:
     Repeated until a refinement obeys the rules (it is offered to
     ``on_feasible``) or ``steps`` relaxations are spent. Started at the root for
     the first incumbents, and from a node's best Lagrangian solution, whose few
-    violations such a dive usually settles. Returns the relaxations solved.
+    violations such a dive usually settles. A frozen dive that leaves some
+    faces' parity no way out opens the regions holding those faces instead.
+    Returns the relaxations solved.
     """
+    problem = search.problem
     solved = 0
     for _ in range(steps):
-        state = state.copy()
-        state[out.touched] = fix
-        state = _propagate(search.problem, state)
-        if state is None:
+        fixed = state.copy()
+        fixed[out.touched] = fix
+        fixed = _propagate(problem, fixed)
+        if fixed is None:
             break
         try:
-            out = _relaxation(search, state, mu)
-        except _Unmatchable:
-            break
+            new = _relaxation(search, fixed, mu)
+        except _Unmatchable as err:
+            if fix != FROZEN:
+                break
+            stuck = np.zeros(problem.topology.n_faces, dtype=bool)
+            stuck[err.faces[err.faces >= 0]] = True
+            fixed = state.copy()
+            fixed[out.touched] = FROZEN
+            fixed[out.touched & stuck[problem.regions.faces].any(axis=1)] = OPEN
+            fixed = _propagate(problem, fixed)
+            if fixed is None:
+                break
+            try:
+                new = _relaxation(search, fixed, mu)
+            except _Unmatchable:
+                break
+        state, out = fixed, new
         solved += 1
         if not out.touched.any():
             on_feasible(out)
