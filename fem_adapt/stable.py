@@ -826,14 +826,6 @@ def _propagate(problem: StableProblem, state: np.ndarray) -> np.ndarray | None:
         state = new
 
 
-def _must_split(problem: StableProblem, state: np.ndarray) -> np.ndarray:
-    """(R,) mask: regions with one of their nine edges split by S or by an opened
-    region's long edges (such a region cannot freeze)."""
-    split = problem.base.mandatory.copy()
-    split[problem.region_edges[state == OPEN][:, [LONG1, LONG2]].ravel()] = True
-    return split[problem.region_edges].any(axis=1)
-
-
 _INNER_SLOTS = [S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1]
 #: Lagrangian pairs per region: its six inner slots and its grid's two X edges.
 _PAIRS = len(_INNER_SLOTS) + 2
@@ -853,11 +845,12 @@ _PATIENCE = 8
 #: rounded bound: there a few branch nodes close the gap for less than the
 #: ascent's last steps.
 _CLOSE_PATIENCE = 4
+_CLOSE_UNITS = 8
 #: A step after which the bound fell (it overshot) shrinks the next ones by this
 #: factor: on adaptive L-shape rounds the ascent zig-zagged between solutions
-#: that break the rules and ones with slack, the bound falling every other step.
+#: that break the rules and ones with slack, the bound falling every other step
+#: (0.5 made the 100 x 100 circle front take 2000 nodes).
 _DROP_DECAY = 0.7
-_CLOSE_UNITS = 8
 
 
 @dataclass(frozen=True, eq=False)
