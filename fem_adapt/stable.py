@@ -1085,9 +1085,8 @@ class _Search:
         links = self.links
         w = weight if self.loops.size == 0 else weight[links]
         g = self.link_graph
-        first = (
-            self.seed is None and self.session is None and np.all(w > 0) and np.all(np.isfinite(w))
-        )
+        started = self.seed is not None or self.session is not None
+        first = not started and np.all(w > 0) and np.all(np.isfinite(w))
         if first:
             # The common first solve (most searches end there): the graph as it is,
             # on a ball around T. Where T is too dense for a ball, a session's
@@ -1106,9 +1105,7 @@ class _Search:
                 in_join[used] = True
                 self.seed = (w.copy(), odd.copy(), in_join)
                 return used if self.loops.size == 0 else np.concatenate([links[used], loops])
-        if self.use_session and (
-            first or self.session is not None or self.seed is not None or np.any(w == 0)
-        ):
+        if self.use_session and (first or started or np.any(w == 0)):
             # Later solves, a dense first one, or zero weights (min_tjoin would
             # round them up): one matching solver per large component, re-solving
             # only what changed since the last solve.
