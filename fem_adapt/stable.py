@@ -851,6 +851,9 @@ _CLOSE_UNITS = 8
 #: that break the rules and ones with slack, the bound falling every other step
 #: (0.5 made the 100 x 100 circle front take 2000 nodes).
 _DROP_DECAY = 0.7
+#: Radius (in edges) around a step's changes within which a subgradient step or a
+#: dive re-solves a large component (``TJoinCache.solve(near=...)``).
+_NEAR_RADIUS = 32.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -865,6 +868,7 @@ class _Relaxed:
     touched: np.ndarray  # regions whose grid is used but that are not opened
     subgradient: np.ndarray  # (R * _PAIRS,) y_e - o_R on the pairs in play, else 0
     slack: np.ndarray  # (R,) sum of mu * (o_R - y_e) per region
+    exact: bool = True  # whether the T-join is a minimum one (else ``bound`` may be high)
 
 
 def _lagrange_pairs(
@@ -1078,8 +1082,12 @@ class _Search:
         )
         return weight, odd, mandatory, constant
 
-    def tjoin(self, weight: np.ndarray, odd: np.ndarray) -> np.ndarray:
-        """Indices of a minimum T-join's edges (``inf`` weights are absent edges)."""
+    def tjoin(self, weight: np.ndarray, odd: np.ndarray, near: float | None = None) -> np.ndarray:
+        """Indices of a minimum T-join's edges (``inf`` weights are absent edges).
+
+        With ``near``, large components may be re-solved only near their changes
+        (:meth:`~fem_adapt.tjoin.TJoinCache.solve`): a T-join, not proved minimum.
+        """
         # A loop changes no parity: it belongs in the T-join exactly when it pays.
         loops = self.loops[weight[self.loops] < 0]
         links = self.links
@@ -1116,7 +1124,7 @@ class _Search:
                 if self.seed is not None:
                     self.session.seed(*self.seed)
             try:
-                used = np.flatnonzero(self.session.solve(w, odd))
+                used = np.flatnonzero(self.session.solve(w, odd, near=near))
                 return np.concatenate([links[used], loops])
             except ValueError:
                 self.use_session = False  # weights off the session's grid: solve afresh
@@ -1126,7 +1134,9 @@ class _Search:
         return np.concatenate([links[in_join], loops])
 
 
-def _relaxation(search: _Search, state: np.ndarray, mu: np.ndarray | None = None) -> _Relaxed:
+def _relaxation(
+    search: _Search, state: np.ndarray, mu: np.ndarray | None = None, near: float | None = None
+) -> _Relaxed:
     problem, g, reg = search.problem, search.g, search.reg
     weight, odd, mandatory, constant = search.node(state)
     plain_weight = weight
@@ -1150,7 +1160,7 @@ def _relaxation(search: _Search, state: np.ndarray, mu: np.ndarray | None = None
         has = np.flatnonzero((lam >= 0) & (opening < 0) & (mu_region != 0))
         weight[lam[has]] += mu_region[has]
         mu_constant = float(mu_region[has].sum())
-    used = search.tjoin(weight, odd)
+    used = search.tjoin(weight, odd, near)
     split = mandatory.copy()
     labels = g.label[used]
     split[labels[labels >= 0]] = True
@@ -1181,7 +1191,8 @@ def _relaxation(search: _Search, state: np.ndarray, mu: np.ndarray | None = None
             s = in_join[edges] - opened[ids // _PAIRS]
             subgradient[ids] = s
             slack = np.bincount(ids // _PAIRS, weights=-mu[ids] * s, minlength=r)
-    return _Relaxed(split, opened, x, value, lagrangian, touched, subgradient, slack)
+    exact = near is None or search.session is None or not search.session.stale.any()
+    return _Relaxed(split, opened, x, value, lagrangian, touched, subgradient, slack, exact)
 
 
 def _lagrange(
@@ -1211,6 +1222,21 @@ def _lagrange(
     relaxation.
     """
     best_bound, best_mu, best = -np.inf, mu, None
+    # The steps after the first re-solve large components near their changes only
+    # (a T-join, maybe not a minimum one, so its bound may be too high); a bound
+    # that decides anything is solved again exactly first.
+    proved = (-np.inf, mu, None)
+
+    def prove():
+        nonlocal best_bound, best_mu, best, proved, upper
+        if best is not None and not best.exact:
+            again = _relaxation(search, state, best_mu)
+            if not again.touched.any():
+                upper = on_feasible(again)
+            if again.bound > proved[0]:
+                proved = (again.bound, best_mu, again)
+        best_bound, best_mu, best = proved
+
     theta = _THETA0
     last_gain = 0  # iteration of the last rise of the rounded bound
     last_rise = 0  # iteration of the last rise of the bound (or of the last step cut)
@@ -1220,9 +1246,11 @@ def _lagrange(
         if it == 0 and first is not None:
             out = first
         else:
-            out = _relaxation(search, state, mu)
+            out = _relaxation(search, state, mu, near=None if it == 0 else _NEAR_RADIUS)
         if not out.touched.any():
             upper = on_feasible(out)
+        if out.exact and out.bound > proved[0]:
+            proved = (out.bound, mu, out)
         if out.bound > best_bound + 1e-9:
             last_rise = it
             if rounded(out.bound) > rounded(best_bound):
@@ -1237,7 +1265,9 @@ def _lagrange(
             int(out.touched.sum()),
         )
         if rounded(best_bound) >= upper - 1e-9:
-            break
+            prove()
+            if rounded(best_bound) >= upper - 1e-9:
+                break
         wait = _PATIENCE if patience is None else patience
         if upper - rounded(best_bound) <= close + 1e-9:
             wait = min(wait, _CLOSE_PATIENCE)
@@ -1266,6 +1296,7 @@ def _lagrange(
             last_rise = it
             mu_cont = best_mu.astype(float)
             mu = best_mu
+    prove()
     return best_bound, best_mu, best
 
 
@@ -1288,7 +1319,7 @@ def _dive(search: _Search, state, out, fix, mu, on_feasible, steps: int) -> int:
         if fixed is None:
             break
         try:
-            new = _relaxation(search, fixed, mu)
+            new = _relaxation(search, fixed, mu, near=_NEAR_RADIUS)
         except _Unmatchable as err:
             if fix != FROZEN:
                 break
@@ -1301,7 +1332,7 @@ def _dive(search: _Search, state, out, fix, mu, on_feasible, steps: int) -> int:
             if fixed is None:
                 break
             try:
-                new = _relaxation(search, fixed, mu)
+                new = _relaxation(search, fixed, mu, near=_NEAR_RADIUS)
             except _Unmatchable:
                 break
         state, out = fixed, new

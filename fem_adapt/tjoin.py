@@ -61,6 +61,8 @@ _DENSE_WHOLE = 0.12
 # solves) costs little more, and a ball that large that escapes is wasted
 # (1.5 s of an 8.3e5-quad stable round's 11.6% ball).
 _DENSE_CALLER = 0.05
+#: TJoinCache: components with at least this many nodes get a solver of their own.
+_LARGE_COMPONENT = 2000
 
 # ``reduce="auto"`` contracts the graph when this share of its nodes has degree <= 2.
 _REDUCE_FRACTION = 0.5
@@ -793,12 +795,14 @@ class TJoinCache:
         The edge set (loops not allowed).
     scale : int
         As for :class:`TJoinSession`.
-    large : int
-        Components with at least this many nodes get a session of their own.
+    large : int, optional
+        Components with at least this many nodes (default ``_LARGE_COMPONENT``)
+        get a session of their own.
     """
 
-    def __init__(self, g: StripGraph, scale: int, large: int = 2000):
-        self.g, self.q, self.large = g, int(scale), large
+    def __init__(self, g: StripGraph, scale: int, large: int | None = None):
+        self.g, self.q = g, int(scale)
+        self.large = _LARGE_COMPONENT if large is None else large
         inner = g.v != g.boundary_node
         n = g.n_nodes
         _, self.comp = connected_components(
@@ -813,8 +817,16 @@ class TJoinCache:
         self.weight: np.ndarray | None = None
         self.odd: np.ndarray | None = None
         self.used = np.zeros(g.u.size, dtype=bool)
+        # The weights, T and T-join of the last exact solve of each component, and
+        # which components have had one.
+        self._proved = (g.weight.copy(), np.zeros(n, dtype=bool), np.zeros(g.u.size, dtype=bool))
+        self._solved = np.zeros(self.n_comp, dtype=bool)
         self.sessions: dict[int, tuple] = {}  # component -> (edges, nodes, session)
+        # Components whose T-join came from a local re-solve (not proved minimum).
+        self.stale = np.zeros(self.n_comp, dtype=bool)
+        self._metric: dict[int, object] = {}  # component -> unit-weight CSR of its nodes
         self.solves = 0
+        self.near_solves = 0
         self.builds = 0
 
     def seed(self, weight: np.ndarray, odd: np.ndarray, used: np.ndarray) -> None:
@@ -823,6 +835,8 @@ class TJoinCache:
         self.odd = odd.copy()
         self.odd[self.g.boundary_node] = False
         self.used = used.copy()
+        self._proved = (self.weight.copy(), self.odd.copy(), self.used.copy())
+        self._solved[:] = True
 
     def _part(
         self, changed: np.ndarray, weight: np.ndarray, odd: np.ndarray, localize: bool = True
@@ -848,8 +862,53 @@ class TJoinCache:
         self.builds += 1
         return edges, nodes, TJoinSession(sub, self.q, localize=localize)
 
-    def solve(self, weight: np.ndarray, odd: np.ndarray) -> np.ndarray:
-        """A (K,) bool mask of a minimum T-join's edges; as :meth:`TJoinSession.solve`."""
+    def _near(self, c: int, weight: np.ndarray, odd: np.ndarray, radius: float) -> np.ndarray:
+        """A T-join of component ``c`` that re-solves only around what changed.
+
+        The component's last exactly solved T-join J is kept outside the nodes
+        within ``radius`` (unit edge lengths) of a weight or parity that changed
+        since (so that the errors of successive local solves do not add up); inside,
+        the component's session matches T' = T xor odd(J outside) and the
+        result is that matching xor J outside. Its parity is right by
+        construction, so it is a T-join, but not proved minimum: the caller
+        marks the component stale.
+        """
+        edges, nodes, session = self.sessions[c]
+        sub = session.g
+        b = sub.n_nodes - 1  # _part puts the boundary node last
+        w, t = weight[edges], odd[nodes]
+        pw, pt, pu = self._proved
+        prev_w, prev_t, prev_used = pw[edges], pt[nodes], pu[edges]
+        moved = np.flatnonzero(w != prev_w)
+        seeds = np.unique(np.concatenate([sub.u[moved], sub.v[moved], np.flatnonzero(t != prev_t)]))
+        seeds = seeds[seeds != b]
+        if seeds.size == 0:
+            return prev_used.copy()
+        metric = self._metric.get(c)
+        if metric is None:
+            inner = sub.v != b
+            metric = coo_matrix(
+                (np.ones(int(inner.sum())), (sub.u[inner], sub.v[inner])), shape=(b, b)
+            ).tocsr()
+            self._metric[c] = metric
+        dist = dijkstra(metric, directed=False, indices=seeds, limit=radius, min_only=True)
+        inside = np.append(np.isfinite(dist), True)  # the boundary node is free anyway
+        kept = prev_used & ~(inside[sub.u] & inside[sub.v])
+        ends = np.concatenate([sub.u[kept], sub.v[kept]])
+        target = t ^ (np.bincount(ends, minlength=sub.n_nodes) % 2 == 1)
+        target[b] = False
+        self.near_solves += 1
+        return session.solve(w, target) ^ kept
+
+    def solve(self, weight: np.ndarray, odd: np.ndarray, near: float | None = None) -> np.ndarray:
+        """A (K,) bool mask of a minimum T-join's edges; as :meth:`TJoinSession.solve`.
+
+        With ``near`` (a radius in edges), a large component that already has a
+        solver is re-solved only within that distance of its changes
+        (:meth:`_near`): a T-join, not necessarily a minimum one, for a caller
+        that only needs a good one (a subgradient step, a dive). The next solve
+        without ``near`` matches such components whole again.
+        """
         g = self.g
         odd = odd.copy()
         odd[g.boundary_node] = False
@@ -859,10 +918,16 @@ class TJoinCache:
         else:
             changed[self.edge_comp[weight != self.weight]] = True
             changed[self.comp[np.flatnonzero(odd != self.odd)]] = True
+            if near is None:
+                changed |= self.stale
         changed[self.comp[g.boundary_node]] = False
         ids = np.flatnonzero(changed)
         parts = []
+        nearby = []
         for c in ids[self.size[ids] >= self.large].tolist():
+            if near is not None and c in self.sessions and self._solved[c]:
+                nearby.append(c)
+                continue
             if c not in self.sessions:
                 one = np.zeros(self.n_comp, dtype=bool)
                 one[c] = True
@@ -881,8 +946,16 @@ class TJoinCache:
         )
         # All parts first: a part that cannot be matched leaves the cache as it was.
         joins = [session.solve(weight[edges], odd[nodes]) for edges, nodes, session in parts]
-        for (edges, _, _), used in zip(parts, joins, strict=True):
+        near_joins = [self._near(c, weight, odd, near) for c in nearby]
+        pw, pt, pu = self._proved
+        for (edges, nodes, _), used in zip(parts, joins, strict=True):
             self.used[edges] = used
+            pw[edges], pt[nodes], pu[edges] = weight[edges], odd[nodes], used
+        for c, used in zip(nearby, near_joins, strict=True):
+            self.used[self.sessions[c][0]] = used
+        self.stale[ids] = False
+        self._solved[ids] = True
+        self.stale[nearby] = True
         self.weight = weight.copy()
         self.odd = odd
         self.solves += 1

@@ -136,6 +136,70 @@ def test_lagrangian_bound_closes_the_gap_of_a_dense_front(c):
     assert fast.objective - fast.info["root_bound"] < 0.5 * (fast.objective - plain.bound)
 
 
+@pytest.fixture
+def every_component_local(monkeypatch):
+    """Every component of 3 nodes or more gets its own solver, so that the searches
+    of small instances re-solve near the changes as large rounds do; counts those."""
+    import fem_adapt.stable as stable
+    import fem_adapt.tjoin as tjoin
+
+    monkeypatch.setattr(tjoin, "_LARGE_COMPONENT", 3)
+    # A ball of the changed nodes alone: the local T-joins are often far from minimum.
+    monkeypatch.setattr(stable, "_NEAR_RADIUS", 0.0)
+    calls = []
+    near = tjoin.TJoinCache._near
+
+    def counted(self, *args):
+        calls.append(1)
+        return near(self, *args)
+
+    monkeypatch.setattr(tjoin.TJoinCache, "_near", counted)
+    return calls
+
+
+@pytest.mark.parametrize("c", [1.0, 2.0])
+def test_local_resolves_keep_the_search_exact(every_component_local, c):
+    """Subgradient steps and dives re-solve near their changes; the bounds that prune
+    are solved again exactly, so the optimum is still the MIP's."""
+    problem = _circle_front_problem(12, c, 3)
+    fast = solve_stable_tjoin(problem)
+    ref = solve_stable_milp(problem, time_limit=60)
+    assert len(every_component_local) > 10
+    assert ref.optimal and fast.optimal
+    assert fast.objective == pytest.approx(ref.objective)
+    assert fast.info["root_bound"] <= fast.objective + 1e-9
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+@given(size=st.integers(3, 7), rounds=st.integers(2, 3), seed=st.integers(0, 2**32 - 1))
+def test_local_resolves_give_the_optimum_over_rounds(size, rounds, seed):
+    """Random multi-round instances, local re-solves everywhere: the same optimum as
+    the search without them (which the MIP cross-check above covers)."""
+    import fem_adapt.stable as stable
+    import fem_adapt.tjoin as tjoin
+
+    rng = np.random.default_rng(seed)
+    mesh, history, regions = jittered_grid(size, size, seed=int(rng.integers(1000))), None, None
+    for _ in range(rounds):
+        topo = quad_topology(mesh.p, mesh.t)
+        mandatory = rng.random(topo.n_edges) < rng.choice([0.05, 0.15, 0.3])
+        mandatory[rng.integers(topo.n_edges)] = True
+        c = float(rng.choice([0.5, 1.0, 2.0, 10.0]))
+        problem = formulate_stable(mesh, mandatory, c=c, history=history, regions=regions)
+        plain = solve_stable_tjoin(problem)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(tjoin, "_LARGE_COMPONENT", 3)
+            mp.setattr(stable, "_NEAR_RADIUS", float(rng.choice([0.0, 2.0])))
+            local = solve_stable_tjoin(problem)
+        assert plain.optimal and local.optimal
+        assert local.objective == pytest.approx(plain.objective, abs=1e-6)
+        assert evaluate_stable(problem, local.split, local.opened, local.grid_x)[0] == (
+            pytest.approx(local.objective)
+        )
+        out = apply_stable(mesh, plain, history=history)
+        mesh, history, regions = out.mesh, out.history, out.regions
+
+
 def test_a_limited_search_returns_its_incumbent_and_a_valid_bound():
     """On its node limit the branch and bound stops with a true refinement (not better
     than the optimum) and a bound that the optimum does not undercut."""

@@ -86,3 +86,36 @@ def test_session_and_cache_equal_brute_force(graph, kind):
         assert float(weight[used].sum()) == pytest.approx(best)
         deg = np.bincount(u[used], minlength=n_nodes) + np.bincount(v[used], minlength=n_nodes)
         assert np.array_equal((deg % 2 == 1)[:-1], odd[:-1])
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@given(graphs(), st.sampled_from([0.5, 1.0, 3.0]))
+def test_cache_near_solves_are_tjoins_and_the_next_exact_solve_is_minimum(graph, radius):
+    """A local re-solve gives some T-join; the exact solve after it, the minimum one."""
+    n_nodes, u, v, steps = graph
+    w0, odd0 = steps[0]
+    g = StripGraph(
+        n_nodes=n_nodes,
+        u=u,
+        v=v,
+        weight=np.where(np.isfinite(w0), np.abs(w0), 1.0),
+        label=np.arange(u.size),
+        face=np.zeros(u.size, dtype=np.int64),
+        odd=odd0,
+    )
+    solver = TJoinCache(g, 4, large=3)
+    for weight, odd in steps:
+        best = _brute_force(u, v, weight, odd, n_nodes)
+        for near in (radius, None):
+            if not np.isfinite(best):
+                with pytest.raises(_Unmatchable):
+                    solver.solve(weight, odd, near=near)
+                continue
+            used = solver.solve(weight, odd, near=near)
+            assert np.isfinite(weight[used]).all()
+            deg = np.bincount(u[used], minlength=n_nodes) + np.bincount(v[used], minlength=n_nodes)
+            assert np.array_equal((deg % 2 == 1)[:-1], odd[:-1])
+            if near is None:
+                assert float(weight[used].sum()) == pytest.approx(best)
+            else:
+                assert float(weight[used].sum()) >= best - 1e-9
