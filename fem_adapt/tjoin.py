@@ -777,6 +777,14 @@ class TJoinSession:
         return used ^ neg
 
 
+def _gather(order: np.ndarray, start: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """``order[start[i]:start[i + 1]]`` for every ``i`` in ``ids``, concatenated."""
+    lo = start[ids]
+    count = start[ids + 1] - lo
+    offset = np.repeat(lo - np.concatenate([[0], np.cumsum(count)[:-1]]), count)
+    return order[offset + np.arange(int(count.sum()))]
+
+
 class TJoinCache:
     """Minimum T-joins of one edge set, re-solving only the components that changed.
 
@@ -814,6 +822,14 @@ class TJoinCache:
         self.n_comp = int(self.comp.max()) + 1
         self.size = np.bincount(self.comp, minlength=self.n_comp)
         self.edge_comp = self.comp[g.u]  # ``u`` is never the boundary node
+        # Nodes and edges grouped by component, for gathering a few components
+        # without passes over the whole graph.
+        self._node_order = np.argsort(self.comp, kind="stable")
+        self._node_start = np.concatenate([[0], np.cumsum(self.size)])
+        self._edge_order = np.argsort(self.edge_comp, kind="stable")
+        self._edge_start = np.concatenate(
+            [[0], np.cumsum(np.bincount(self.edge_comp, minlength=self.n_comp))]
+        )
         self.weight: np.ndarray | None = None
         self.odd: np.ndarray | None = None
         self.used = np.zeros(g.u.size, dtype=bool)
@@ -843,16 +859,16 @@ class TJoinCache:
     ) -> tuple:
         """The components ``changed`` (mask) as a session of their own."""
         g = self.g
-        edges = np.flatnonzero(changed[self.edge_comp])
-        node_in = changed[self.comp]
-        node_in[g.boundary_node] = False
-        nodes = np.append(np.flatnonzero(node_in), g.boundary_node)
-        index = np.full(g.n_nodes, -1, dtype=np.int64)
-        index[nodes] = np.arange(nodes.size)
+        ids = np.flatnonzero(changed)
+        ids = ids[ids != self.comp[g.boundary_node]]
+        edges = np.sort(_gather(self._edge_order, self._edge_start, ids))
+        nodes = np.append(
+            np.sort(_gather(self._node_order, self._node_start, ids)), g.boundary_node
+        )
         sub = StripGraph(
             n_nodes=int(nodes.size),
-            u=index[g.u[edges]],
-            v=index[g.v[edges]],
+            u=np.searchsorted(nodes, g.u[edges]),
+            v=np.searchsorted(nodes, g.v[edges]),
             weight=weight[edges],
             label=g.label[edges],
             face=g.face,
@@ -921,6 +937,14 @@ class TJoinCache:
             if near is None:
                 changed |= self.stale
         changed[self.comp[g.boundary_node]] = False
+        # A component without odd nodes or negative weights takes no edge. Most
+        # components of a stable round are such (410k of 420k, a third of the
+        # nodes, on an 8.2e5-quad L-shape round): no solver sees them.
+        live = np.zeros(self.n_comp, dtype=bool)
+        live[self.comp[np.flatnonzero(odd)]] = True
+        live[self.edge_comp[weight < 0]] = True
+        empty = changed & ~live
+        changed &= live
         ids = np.flatnonzero(changed)
         parts = []
         nearby = []
@@ -953,8 +977,13 @@ class TJoinCache:
             pw[edges], pt[nodes], pu[edges] = weight[edges], odd[nodes], used
         for c, used in zip(nearby, near_joins, strict=True):
             self.used[self.sessions[c][0]] = used
-        self.stale[ids] = False
-        self._solved[ids] = True
+        if empty.any():
+            none = empty[self.edge_comp]
+            self.used[none] = pu[none] = False
+            pw[none] = weight[none]
+            pt[empty[self.comp]] = False
+        self.stale[ids] = self.stale[empty] = False
+        self._solved[ids] = self._solved[empty] = True
         self.stale[nearby] = True
         self.weight = weight.copy()
         self.odd = odd
