@@ -1218,8 +1218,12 @@ def _lagrange(
     ``close`` above the rounded bound. Three steps without a rise of the best
     bound halve the step and return to the best multipliers (Held-Karp); a
     step after which the bound fell shrinks the step by ``_DROP_DECAY``.
-    Returns the best bound, its multipliers (on the ``_MU_GRID``) and its
-    relaxation.
+    The steps after the first re-solve large components only within
+    ``_NEAR_RADIUS`` of what changed since their last exact solve; their
+    bounds steer the steps, and the best multipliers are solved again exactly
+    before their bound stops the steps or is returned.
+    Returns the best bound (of an exact solve), its multipliers (on the
+    ``_MU_GRID``) and its relaxation.
     """
     best_bound, best_mu, best = -np.inf, mu, None
     # The steps after the first re-solve large components near their changes only
@@ -1375,7 +1379,11 @@ def solve_stable_tjoin(
     All relaxations of a search share one graph (:class:`_Search`): after the
     first, only the components of the strip graph that a step or a branch
     changed are matched again, each large one in a fusion-blossom solver kept
-    for the whole search (:class:`~fem_adapt.tjoin.TJoinCache`).
+    for the whole search (:class:`~fem_adapt.tjoin.TJoinCache`). Subgradient
+    steps and dives re-solve a large component only near its changes (a
+    T-join, not proved minimum: 30 to 40 ms instead of 200 ms for 2.4e5 nodes);
+    every bound that is returned, prunes or stops the steps comes from an
+    exact solve.
 
     Parameters
     ----------

@@ -795,7 +795,8 @@ class TJoinCache:
     only, so only the components holding a change are matched again: each large
     one in a :class:`TJoinSession` of its own, kept for the next time it
     changes, and the small ones together in one matching. The others keep
-    their previous T-join.
+    their previous T-join. A solve with ``near`` may re-solve a large one only
+    around its changes (:meth:`_near`), which the next exact solve undoes.
 
     Parameters
     ----------
@@ -963,9 +964,10 @@ class TJoinCache:
         if small.any():
             parts.append(self._part(small, weight, odd))
         log.debug(
-            "tjoin cache: %d changed components, %d nodes, %d builds so far",
+            "tjoin cache: %d changed components, %d nodes (%d near), %d builds so far",
             ids.size,
             int(self.size[ids].sum()),
+            len(nearby),
             self.builds,
         )
         # All parts first: a part that cannot be matched leaves the cache as it was.
