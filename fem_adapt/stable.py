@@ -1298,6 +1298,7 @@ def _lagrange(
             # steps; with this, 190 to 234 nodes for 30 to 60 steps.)
             theta *= 0.5
             last_rise = it
+            prove()  # go back to multipliers whose bound is real
             mu_cont = best_mu.astype(float)
             mu = best_mu
     prove()

@@ -901,6 +901,10 @@ class TJoinCache:
         seeds = seeds[seeds != b]
         if seeds.size == 0:
             return prev_used.copy()
+        # An edge that became dearer by d may send the T-join around it on a detour
+        # of up to d edges: the ball grows with the largest change.
+        delta = np.abs(w[moved] - prev_w[moved])
+        radius = radius + float(delta[np.isfinite(delta)].max(initial=0.0))
         metric = self._metric.get(c)
         if metric is None:
             inner = sub.v != b
