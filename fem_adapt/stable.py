@@ -854,10 +854,6 @@ _DROP_DECAY = 0.7
 #: Radius (in edges) around a step's changes within which a subgradient step or a
 #: dive re-solves a large component (``TJoinCache.solve(near=...)``).
 _NEAR_RADIUS = 32.0
-#: A proved bound more than this share of the gap (and these cost units) below
-#: the local re-solves' one turns them off for the rest of the search.
-_NEAR_MISS = 0.25
-_NEAR_MISS_UNITS = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -1046,8 +1042,6 @@ class _Search:
         )
         self.scale = scale
         self.seed = None  # the first solve, from which the cache starts
-        # Radius of the local re-solves (None: every solve exact); see _lagrange.
-        self.near = _NEAR_RADIUS
 
     def node(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Weights, T, mandatory mesh edges and constant of the relaxation at ``state``."""
@@ -1243,12 +1237,6 @@ def _lagrange(
             again = _relaxation(search, state, best_mu)
             if not again.touched.any():
                 upper = on_feasible(again)
-            # Local re-solves that miss by a good part of the gap steer the steps
-            # astray (dense circle fronts, where a step moves 40 to 180 regions'
-            # multipliers): the rest of the search solves exactly.
-            gap = upper - again.bound if np.isfinite(upper) else np.inf
-            if best.bound - again.bound > max(_NEAR_MISS * gap, _NEAR_MISS_UNITS):
-                search.near = None
             if again.bound > proved[0]:
                 proved = (again.bound, best_mu, again)
         best_bound, best_mu, best = proved
@@ -1262,7 +1250,7 @@ def _lagrange(
         if it == 0 and first is not None:
             out = first
         else:
-            out = _relaxation(search, state, mu, near=None if it == 0 else search.near)
+            out = _relaxation(search, state, mu, near=None if it == 0 else _NEAR_RADIUS)
         if not out.touched.any():
             upper = on_feasible(out)
         if out.exact and out.bound > proved[0]:
@@ -1336,7 +1324,7 @@ def _dive(search: _Search, state, out, fix, mu, on_feasible, steps: int) -> int:
         if fixed is None:
             break
         try:
-            new = _relaxation(search, fixed, mu, near=search.near)
+            new = _relaxation(search, fixed, mu, near=_NEAR_RADIUS)
         except _Unmatchable as err:
             if fix != FROZEN:
                 break
@@ -1349,7 +1337,7 @@ def _dive(search: _Search, state, out, fix, mu, on_feasible, steps: int) -> int:
             if fixed is None:
                 break
             try:
-                new = _relaxation(search, fixed, mu, near=search.near)
+                new = _relaxation(search, fixed, mu, near=_NEAR_RADIUS)
             except _Unmatchable:
                 break
         state, out = fixed, new

@@ -146,7 +146,6 @@ def every_component_local(monkeypatch):
     monkeypatch.setattr(tjoin, "_LARGE_COMPONENT", 3)
     # A ball of the changed nodes alone: the local T-joins are often far from minimum.
     monkeypatch.setattr(stable, "_NEAR_RADIUS", 0.0)
-    monkeypatch.setattr(stable, "_NEAR_MISS", np.inf)  # and keep them on however they miss
     calls = []
     near = tjoin.TJoinCache._near
 
@@ -191,7 +190,6 @@ def test_local_resolves_give_the_optimum_over_rounds(size, rounds, seed):
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(tjoin, "_LARGE_COMPONENT", 3)
             mp.setattr(stable, "_NEAR_RADIUS", float(rng.choice([0.0, 2.0])))
-            mp.setattr(stable, "_NEAR_MISS", float(rng.choice([0.25, np.inf])))
             local = solve_stable_tjoin(problem)
         assert plain.optimal and local.optimal
         assert local.objective == pytest.approx(plain.objective, abs=1e-6)
