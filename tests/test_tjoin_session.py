@@ -44,6 +44,21 @@ def graphs(draw):
     return n + 1, u, v, steps
 
 
+def _strip_graph(graph) -> StripGraph:
+    """The drawn graph with the first step's T and finite weights (as absolute values)."""
+    n_nodes, u, v, steps = graph
+    w0, odd0 = steps[0]
+    return StripGraph(
+        n_nodes=n_nodes,
+        u=u,
+        v=v,
+        weight=np.where(np.isfinite(w0), np.abs(w0), 1.0),
+        label=np.arange(u.size),
+        face=np.zeros(u.size, dtype=np.int64),
+        odd=odd0,
+    )
+
+
 # fusion-blossom 0.2 panics here ("entered unreachable code", zero weights): the
 # session must fall back to PyMatching for the solve.
 _PANIC = (
@@ -61,16 +76,7 @@ _PANIC = (
 def test_session_and_cache_equal_brute_force(graph, kind):
     """Parallel, boundary, negative, zero and removed edges, over several solves."""
     n_nodes, u, v, steps = graph
-    w0, odd0 = steps[0]
-    g = StripGraph(
-        n_nodes=n_nodes,
-        u=u,
-        v=v,
-        weight=np.where(np.isfinite(w0), np.abs(w0), 1.0),
-        label=np.arange(u.size),
-        face=np.zeros(u.size, dtype=np.int64),
-        odd=odd0,
-    )
+    g = _strip_graph(graph)
     if kind == "cache":
         solver = TJoinCache(g, 4, large=3)
     else:
@@ -93,16 +99,7 @@ def test_session_and_cache_equal_brute_force(graph, kind):
 def test_cache_near_solves_are_tjoins_and_the_next_exact_solve_is_minimum(graph, radius):
     """A local re-solve gives some T-join; the exact solve after it, the minimum one."""
     n_nodes, u, v, steps = graph
-    w0, odd0 = steps[0]
-    g = StripGraph(
-        n_nodes=n_nodes,
-        u=u,
-        v=v,
-        weight=np.where(np.isfinite(w0), np.abs(w0), 1.0),
-        label=np.arange(u.size),
-        face=np.zeros(u.size, dtype=np.int64),
-        odd=odd0,
-    )
+    g = _strip_graph(graph)
     solver = TJoinCache(g, 4, large=3)
     for weight, odd in steps:
         best = _brute_force(u, v, weight, odd, n_nodes)
