@@ -834,16 +834,14 @@ class TJoinCache:
         self.weight: np.ndarray | None = None
         self.odd: np.ndarray | None = None
         self.used = np.zeros(g.u.size, dtype=bool)
-        # The weights, T and T-join of the last exact solve of each component, and
-        # which components have had one.
+        # The weights, T and T-join of the last exact solve of each component.
         self._proved = (g.weight.copy(), np.zeros(n, dtype=bool), np.zeros(g.u.size, dtype=bool))
-        self._solved = np.zeros(self.n_comp, dtype=bool)
-        self.sessions: dict[int, tuple] = {}  # component -> (edges, nodes, session)
+        # component -> (edges, nodes, session), kept once the session has solved it
+        self.sessions: dict[int, tuple] = {}
         # Components whose T-join came from a local re-solve (not proved minimum).
         self.stale = np.zeros(self.n_comp, dtype=bool)
         self._metric: dict[int, object] = {}  # component -> unit-weight CSR of its nodes
         self.solves = 0
-        self.near_solves = 0
         self.builds = 0
 
     def seed(self, weight: np.ndarray, odd: np.ndarray, used: np.ndarray) -> None:
@@ -853,7 +851,6 @@ class TJoinCache:
         self.odd[self.g.boundary_node] = False
         self.used = used.copy()
         self._proved = (self.weight.copy(), self.odd.copy(), self.used.copy())
-        self._solved[:] = True
 
     def _part(
         self, changed: np.ndarray, weight: np.ndarray, odd: np.ndarray, localize: bool = True
@@ -918,7 +915,6 @@ class TJoinCache:
         ends = np.concatenate([sub.u[kept], sub.v[kept]])
         target = t ^ (np.bincount(ends, minlength=sub.n_nodes) % 2 == 1)
         target[b] = False
-        self.near_solves += 1
         return session.solve(w, target) ^ kept
 
     def solve(self, weight: np.ndarray, odd: np.ndarray, near: float | None = None) -> np.ndarray:
@@ -953,17 +949,22 @@ class TJoinCache:
         ids = np.flatnonzero(changed)
         parts = []
         nearby = []
+        # New sessions join self.sessions once their solve succeeds, so that every
+        # kept one has an exact solve for _near to start from.
+        built = {}
         for c in ids[self.size[ids] >= self.large].tolist():
-            if near is not None and c in self.sessions and self._solved[c]:
-                nearby.append(c)
+            if c in self.sessions:
+                if near is not None:
+                    nearby.append(c)
+                else:
+                    parts.append(self.sessions[c])
                 continue
-            if c not in self.sessions:
-                one = np.zeros(self.n_comp, dtype=bool)
-                one[c] = True
-                # The whole component: a ball around its T escaped on L-shape rounds
-                # (and was built again twice as wide) more often than not.
-                self.sessions[c] = self._part(one, weight, odd, localize=False)
-            parts.append(self.sessions[c])
+            one = np.zeros(self.n_comp, dtype=bool)
+            one[c] = True
+            # The whole component: a ball around its T escaped on L-shape rounds
+            # (and was built again twice as wide) more often than not.
+            built[c] = self._part(one, weight, odd, localize=False)
+            parts.append(built[c])
         small = changed & (self.size < self.large)
         if small.any():
             parts.append(self._part(small, weight, odd))
@@ -988,8 +989,8 @@ class TJoinCache:
             self.used[none] = pu[none] = False
             pw[none] = weight[none]
             pt[empty[self.comp]] = False
+        self.sessions.update(built)
         self.stale[ids] = self.stale[empty] = False
-        self._solved[ids] = self._solved[empty] = True
         self.stale[nearby] = True
         self.weight = weight.copy()
         self.odd = odd
