@@ -59,8 +59,14 @@ _DENSE_WHOLE = 0.12
 # With ``min_tjoin(whole=False)`` a first ball larger than this fraction of the
 # graph is not tried: the caller's own whole-graph solve (kept for later
 # solves) costs little more, and a ball that large that escapes is wasted
-# (1.5 s of an 8.3e5-quad stable round's 11.6% ball).
+# (1.5 s of an 8.3e5-quad stable round's 11.6% ball). That holds where strips
+# are long: more than ``_LONG_STRIPS`` of the nodes have degree <= 2 (faces with
+# no turn edge), 41 to 53% on adaptive L-shape rounds. On graphs of short
+# strips (1 to 8% on grid rounds) balls mostly hold their T-join and the first
+# one may cover ``_DENSE_WHOLE``: on 1e4-quad grid rounds (5.5% and 10.2% balls)
+# the caller's whole-graph solvers cost 3 to 4 times the ball's solve.
 _DENSE_CALLER = 0.05
+_LONG_STRIPS = 0.2
 #: TJoinCache: components with at least this many nodes get a solver of their own.
 _LARGE_COMPONENT = 2000
 
@@ -446,11 +452,17 @@ def min_tjoin(
         info["backend"] = backend
     match = _match_fusion if backend == "fusion-blossom" else _match_pymatching
     max_weight = float(g.weight.max(initial=1.0))
+    runs = 0.0  # the share of nodes on runs (degree <= 2), where it matters
+    if reduce == "auto" or not whole:
+        runs = np.count_nonzero(_edge_degrees(g.n_nodes, g.u, g.v) <= 2) / g.n_nodes
     if reduce == "auto":
         # Worth a pass only where runs are common (y barred from many faces); on a
         # first round nearly every node branches through its turn edge.
-        deg = _edge_degrees(g.n_nodes, g.u, g.v)
-        reduce = bool(np.count_nonzero(deg <= 2) > _REDUCE_FRACTION * g.n_nodes)
+        reduce = bool(runs > _REDUCE_FRACTION)
+    if whole:
+        dense = _DENSE_WHOLE
+    else:
+        dense = _DENSE_CALLER if runs > _LONG_STRIPS else _DENSE_WHOLE
     forced = np.zeros(g.u.size, dtype=bool)
     forced_weight = 0.0
     group = np.arange(g.u.size, dtype=np.int64)
@@ -476,7 +488,6 @@ def min_tjoin(
         if localize:
             dist = dijkstra(graph, directed=False, indices=odd, limit=r, min_only=True)
             inside = np.isfinite(dist)
-            dense = _DENSE_WHOLE if whole else _DENSE_CALLER
             if inside.sum() > (0.4 if rounds > 1 else dense) * g.n_nodes:
                 # Most of the graph already: one solve of all of it beats more doublings.
                 localize = False

@@ -388,12 +388,21 @@ def test_min_tjoin_whole_false_signals_a_dense_t_and_agrees_otherwise():
     assert info["subgraph_nodes"] < 0.1 * g.n_nodes
     _, plain_value, _ = min_tjoin(g, localize=False)
     assert value == plain_value
-    # A first ball of 5-12% of the graph: matched as a ball by default, but with
-    # whole=False not tried (the caller's whole-graph solve costs little more).
+    # A first ball of 5-12% of the graph: matched as a ball by default, and with
+    # whole=False too where strips are short (every face may take a y) ...
     mid = strip_graph(
         formulate(topo, np.random.default_rng(1).choice(topo.n_edges, 8, replace=False), c=1.0)
     )
-    _, _, info = min_tjoin(mid)
+    _, mid_value, info = min_tjoin(mid)
     assert info["rounds"] == 1 and 0.05 < info["subgraph_nodes"] / mid.n_nodes < 0.12
+    _, value, info = min_tjoin(mid, whole=False)
+    assert info["rounds"] == 1 and value == mid_value
+    # ... but not where 40% of the faces take no y (long strips, where such balls
+    # escape): the caller's whole-graph solve costs little more.
+    rng = np.random.default_rng(0)
+    no_y = rng.random(topo.n_faces) < 0.4
+    long_strips = strip_graph(
+        formulate(topo, rng.choice(topo.n_edges, 6, replace=False), c=1.0, no_y=no_y)
+    )
     with pytest.raises(WholeGraph):
-        min_tjoin(mid, whole=False)
+        min_tjoin(long_strips, whole=False)
