@@ -1402,10 +1402,14 @@ def solve_stable_tjoin(
     skip_frozen_dive : bool
         Run the all-frozen dive only when the all-open dive found nothing.
     repair_every : int
-        At the root and at every ``repair_every``-th node, dive from the best
-        Lagrangian solution (its violating regions opened, or frozen) for an
-        incumbent; 0 turns it off. On a 316 x 316 circle front this takes the
-        incumbent from 2.0% to 0.5% above the bound within 90 s.
+        At the root, at every ``repair_every``-th node, and at every node whose
+        bound is no higher than its parent's, dive from the best Lagrangian
+        solution (its violating regions opened, or frozen) for an incumbent,
+        unless the node is pruned anyway; 0 turns it off. On a 316 x 316 circle
+        front this takes the incumbent from 2.0% to 0.5% above the bound within
+        90 s. On 3e5-quad adaptive rounds the root bound is often the optimum and
+        the root's dives miss it by a few units; the first child that keeps that
+        bound finds it (9 nodes instead of 20).
 
     Returns
     -------
@@ -1504,7 +1508,14 @@ def solve_stable_tjoin(
         bound = rounded(bound)
         if root:
             root_bound = bound
-        if out.touched.any() and repair_every and (root or nodes % repair_every == 0):
+        # A node that keeps its parent's bound is where the optimum most likely
+        # sits; one that is pruned anyway cannot improve the incumbent.
+        if (
+            out.touched.any()
+            and repair_every
+            and bound < best_value - 1e-9
+            and (root or nodes % repair_every == 0 or bound <= lb)
+        ):
             for fix in (OPEN, FROZEN):
                 _dive(search, state, out, fix, mu, on_feasible, 4)
         log.debug(
