@@ -473,6 +473,10 @@ def min_tjoin(
     if odd.size == 0:
         info.update(rounds=0, subgraph_nodes=0, odd_nodes=0, scale=q, exact_costs=exact)
         return np.flatnonzero(forced), forced_weight, info
+    if localize and odd.size > dense * g.n_nodes:
+        # The first ball holds T itself, so it is too dense already (6% of the
+        # nodes on a 5e5-quad stable round, where the ball cost 0.15 s).
+        localize = False
     if localize:
         not_b = g.v != g.boundary_node
         graph = coo_matrix(
