@@ -23,7 +23,7 @@ from fractions import Fraction
 from math import lcm
 
 import numpy as np
-from scipy.sparse import coo_matrix, csc_matrix
+from scipy.sparse import coo_matrix, csc_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError
@@ -107,6 +107,17 @@ def _dedupe(a: np.ndarray, b: np.ndarray, w: np.ndarray, n: int) -> np.ndarray:
     first = np.ones(order.size, dtype=bool)
     first[1:] = key[order[1:]] != key[order[:-1]]
     return order[first]
+
+
+def _metric(g: StripGraph, weight: np.ndarray | None = None) -> csr_matrix:
+    """``g`` without its boundary node and removed (infinite) edges as a CSR
+    matrix of ``weight`` (default ``g.weight``), for balls around T."""
+    weight = g.weight if weight is None else weight
+    keep = (g.v != g.boundary_node) & np.isfinite(weight)
+    return coo_matrix(
+        (np.maximum(weight[keep], 1e-9), (g.u[keep], g.v[keep])),
+        shape=(g.n_nodes, g.n_nodes),
+    ).tocsr()
 
 
 def _edge_degrees(n: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -421,7 +432,8 @@ def min_tjoin(
         Whether a localized solve may end on the whole graph (when T is too
         dense for a ball, or the ball escaped and is already large); False
         raises :class:`WholeGraph` there instead, for a caller that matches
-        the whole graph better its own way.
+        the whole graph better its own way (before reducing the graph when
+        the first ball of the graph as it is is too dense already).
 
     Returns
     -------
@@ -463,6 +475,17 @@ def min_tjoin(
         dense = _DENSE_WHOLE
     else:
         dense = _DENSE_CALLER if runs > _LONG_STRIPS else _DENSE_WHOLE
+    # A pair joined through a y costs about c plus a few splits while escaping
+    # costs the radius twice, so about c / 2 certifies typical instances at once.
+    r = radius if radius is not None else 4.0 + 0.5 * max_weight
+    if reduce and localize and not whole:
+        # Reducing cost more than the whole search on small adaptive rounds, whose
+        # balls are too dense anyway. The ball of the graph as it is holds a
+        # smaller share than the reduced graph's (24% against 36% to 15% against
+        # 15% on L-shape rounds of 1e4 to 3e5 quads), so a dense one here is final.
+        inside = dijkstra(_metric(g), directed=False, indices=odd, limit=r, min_only=True)
+        if np.count_nonzero(np.isfinite(inside)) > dense * g.n_nodes:
+            raise WholeGraph
     forced = np.zeros(g.u.size, dtype=bool)
     forced_weight = 0.0
     group = np.arange(g.u.size, dtype=np.int64)
@@ -478,14 +501,7 @@ def min_tjoin(
         # nodes on a 5e5-quad stable round, where the ball cost 0.15 s).
         localize = False
     if localize:
-        not_b = g.v != g.boundary_node
-        graph = coo_matrix(
-            (np.maximum(g.weight[not_b], 1e-9), (g.u[not_b], g.v[not_b])),
-            shape=(g.n_nodes, g.n_nodes),
-        ).tocsr()
-        # A pair joined through a y costs about c plus a few splits while escaping
-        # costs the radius twice, so about c / 2 certifies typical instances at once.
-        r = radius if radius is not None else 4.0 + 0.5 * max_weight
+        graph = _metric(g)
     rounds = 0
     while True:
         rounds += 1
@@ -644,13 +660,12 @@ class TJoinSession:
         b_node = g.boundary_node
         odd_nodes = np.flatnonzero(odd)
         if self.localize:
-            not_b = (g.v != b_node) & np.isfinite(weight)
-            graph = coo_matrix(
-                (np.maximum(weight[not_b], 1e-9), (g.u[not_b], g.v[not_b])),
-                shape=(g.n_nodes, g.n_nodes),
-            ).tocsr()
             dist = dijkstra(
-                graph, directed=False, indices=odd_nodes, limit=self.radius, min_only=True
+                _metric(g, weight),
+                directed=False,
+                indices=odd_nodes,
+                limit=self.radius,
+                min_only=True,
             )
             inside = np.isfinite(dist)
             if inside.sum() > _DENSE_WHOLE * g.n_nodes:

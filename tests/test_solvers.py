@@ -406,3 +406,31 @@ def test_min_tjoin_whole_false_signals_a_dense_t_and_agrees_otherwise():
     )
     with pytest.raises(WholeGraph):
         min_tjoin(long_strips, whole=False)
+
+
+def test_min_tjoin_whole_false_signals_before_reducing(monkeypatch):
+    """Where most faces take no y (the graph is mostly runs, so it would be
+    reduced) and T is dense, ``whole=False`` signals before the reduction's
+    cost; where T is sparse it still reduces and matches a ball."""
+    import fem_adapt.tjoin as tjoin_module
+    from fem_adapt.stripgraph import strip_graph
+    from fem_adapt.tjoin import WholeGraph, min_tjoin
+
+    m = grid(40, 40)
+    topo = quad_topology(m.p, m.t)
+    rng = np.random.default_rng(2)
+    no_y = rng.random(topo.n_faces) < 0.8
+    dense = strip_graph(formulate(topo, rng.random(topo.n_edges) < 0.1, c=1.0, no_y=no_y))
+    sparse = strip_graph(formulate(topo, [388], c=1.0, no_y=no_y))
+    _, value, info = min_tjoin(sparse, whole=False)
+    assert info["reduced_nodes"] < sparse.n_nodes and info["subgraph_nodes"] < 0.05 * sparse.n_nodes
+    assert value == min_tjoin(sparse, localize=False, reduce=False)[1]
+    _, _, info = min_tjoin(dense)
+    assert info["reduced_nodes"] < dense.n_nodes  # the graph is one to reduce
+
+    def no_reduction(g):
+        raise AssertionError("reduced a graph whose first ball is too dense")
+
+    monkeypatch.setattr(tjoin_module, "_reduce", no_reduction)
+    with pytest.raises(WholeGraph):
+        min_tjoin(dense, whole=False)
