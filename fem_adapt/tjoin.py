@@ -481,10 +481,11 @@ def min_tjoin(
     if reduce and localize and not whole:
         # Reducing cost more than the whole search on small adaptive rounds, whose
         # balls are too dense anyway. The ball of the graph as it is holds a
-        # smaller share than the reduced graph's (24% against 36% to 15% against
-        # 15% on L-shape rounds of 1e4 to 3e5 quads), so a dense one here is final.
-        inside = dijkstra(_metric(g), directed=False, indices=odd, limit=r, min_only=True)
-        if np.count_nonzero(np.isfinite(inside)) > dense * g.n_nodes:
+        # smaller share of it than the reduced graph's ball does (L-shape rounds
+        # of 1e4 to 3e5 quads: 24% against 36%, down to 15% against 15%), so a
+        # dense one here is final.
+        dist = dijkstra(_metric(g), directed=False, indices=odd, limit=r, min_only=True)
+        if np.count_nonzero(np.isfinite(dist)) > dense * g.n_nodes:
             raise WholeGraph
     forced = np.zeros(g.u.size, dtype=bool)
     forced_weight = 0.0
@@ -497,8 +498,8 @@ def min_tjoin(
         info.update(rounds=0, subgraph_nodes=0, odd_nodes=0, scale=q, exact_costs=exact)
         return np.flatnonzero(forced), forced_weight, info
     if localize and odd.size > dense * g.n_nodes:
-        # The first ball holds T itself, so it is too dense already (6% of the
-        # nodes on a 5e5-quad stable round, where the ball cost 0.15 s).
+        # The first ball holds T itself, so it is too dense already (5% of the
+        # nodes on a 3e5-quad stable round): its CSR and Dijkstra would be wasted.
         localize = False
     if localize:
         graph = _metric(g)
