@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 from collections import Counter
 from pathlib import Path
 
@@ -134,6 +135,50 @@ def test_lagrangian_bound_closes_the_gap_of_a_dense_front(c):
     assert plain.bound < fast.objective - 1
     assert plain.bound < fast.info["root_bound"] <= fast.objective + 1e-9
     assert fast.objective - fast.info["root_bound"] < 0.5 * (fast.objective - plain.bound)
+
+
+def test_dives_start_from_nodes_that_keep_their_parents_bound(monkeypatch, caplog):
+    """Besides the root and every 20th node, a node whose bound did not rise
+    above its parent's (and that is not pruned) dives for an incumbent."""
+    import re
+
+    import fem_adapt.stable as stable_module
+
+    events = []
+    plain_dive = stable_module._dive
+
+    def recorded(*args, **kwargs):
+        events.append("dive")
+        return plain_dive(*args, **kwargs)
+
+    monkeypatch.setattr(stable_module, "_dive", recorded)
+    problem = _circle_front_problem(20, 2.0, 3)
+    with caplog.at_level(logging.DEBUG, logger="fem_adapt.stable"):
+        logger = logging.getLogger("fem_adapt.stable")
+        handler = logging.Handler()
+        handler.emit = lambda record: events.append(record.getMessage())
+        logger.addHandler(handler)
+        try:
+            solution = solve_stable_tjoin(problem)
+        finally:
+            logger.removeHandler(handler)
+    assert solution.optimal
+    node_line = re.compile(r"stable node (\d+): bound ([-\d.inf]+) \(parent ([-\d.inf]+)\)")
+    kept = []  # nodes past the root, off the 20-node period, that dived
+    dived = False
+    for event in events:
+        if event == "dive":
+            dived = True
+            continue
+        found = node_line.match(event)
+        if found is None:
+            continue
+        number, bound, parent = int(found[1]), float(found[2]), float(found[3])
+        if dived and np.isfinite(parent) and number % 20:
+            kept.append((number, bound, parent))
+        dived = False
+    assert kept, "no dive from a node that kept its parent's bound"
+    assert all(bound <= parent for _, bound, parent in kept)
 
 
 @pytest.fixture
