@@ -871,7 +871,7 @@ class TJoinCache:
         self.sessions: dict[int, tuple] = {}
         # Components whose T-join came from a local re-solve (not proved minimum).
         self.stale = np.zeros(self.n_comp, dtype=bool)
-        self._metric: dict[int, object] = {}  # component -> unit-weight CSR of its nodes
+        self._unit_metric: dict[int, object] = {}  # component -> unit-weight CSR (_metric)
         self.solves = 0
         self.builds = 0
 
@@ -933,15 +933,12 @@ class TJoinCache:
         # of up to d edges: the ball grows with the largest change.
         delta = np.abs(w[moved] - prev_w[moved])
         radius = radius + float(delta[np.isfinite(delta)].max(initial=0.0))
-        metric = self._metric.get(c)
+        metric = self._unit_metric.get(c)
         if metric is None:
-            inner = sub.v != b
-            metric = coo_matrix(
-                (np.ones(int(inner.sum())), (sub.u[inner], sub.v[inner])), shape=(b, b)
-            ).tocsr()
-            self._metric[c] = metric
+            metric = self._unit_metric[c] = _metric(sub, np.ones(sub.u.size))
         dist = dijkstra(metric, directed=False, indices=seeds, limit=radius, min_only=True)
-        inside = np.append(np.isfinite(dist), True)  # the boundary node is free anyway
+        inside = np.isfinite(dist)
+        inside[b] = True  # the boundary node is free anyway
         kept = prev_used & ~(inside[sub.u] & inside[sub.v])
         ends = np.concatenate([sub.u[kept], sub.v[kept]])
         target = t ^ (np.bincount(ends, minlength=sub.n_nodes) % 2 == 1)
