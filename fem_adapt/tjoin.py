@@ -109,15 +109,20 @@ def _dedupe(a: np.ndarray, b: np.ndarray, w: np.ndarray, n: int) -> np.ndarray:
     return order[first]
 
 
-def _metric(g: StripGraph, weight: np.ndarray | None = None) -> csr_matrix:
+def _metric(g: StripGraph, weight: np.ndarray | None = None, symmetric: bool = False) -> csr_matrix:
     """``g`` without its boundary node and removed (infinite) edges as a CSR
-    matrix of ``weight`` (default ``g.weight``), for balls around T."""
+    matrix of ``weight`` (default ``g.weight``), for balls around T.
+
+    ``symmetric=True`` stores every edge both ways, for ``dijkstra(directed=True)``
+    (which does not transpose the matrix on every call, as ``directed=False``
+    does). Parallel edges add up either way: a ball only steers the solve.
+    """
     weight = g.weight if weight is None else weight
     keep = (g.v != g.boundary_node) & np.isfinite(weight)
-    return coo_matrix(
-        (np.maximum(weight[keep], 1e-9), (g.u[keep], g.v[keep])),
-        shape=(g.n_nodes, g.n_nodes),
-    ).tocsr()
+    u, v, w = g.u[keep], g.v[keep], np.maximum(weight[keep], 1e-9)
+    if symmetric:
+        u, v, w = np.concatenate([u, v]), np.concatenate([v, u]), np.concatenate([w, w])
+    return coo_matrix((w, (u, v)), shape=(g.n_nodes, g.n_nodes)).tocsr()
 
 
 def _edge_degrees(n: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -643,16 +648,52 @@ class TJoinSession:
         self.fallbacks = 0
 
     def _integers(self, weight: np.ndarray) -> np.ndarray:
-        """fusion-blossom weights (even integers) of ``weight >= 0``; removed edges get BIG."""
+        """fusion-blossom weights (even integers) of ``weight >= 0``; removed edges get BIG.
+
+        Checks only that each weight is a multiple of ``1 / scale``; the caller
+        checks the sum (:meth:`_check_sum`).
+        """
         w = 2.0 * self.q * weight
         finite = np.isfinite(w)
         wf = np.where(finite, w, 0.0)
         iw = np.rint(wf)
         if np.any(np.abs(iw - wf) > 1e-6):
             raise ValueError("weights must be multiples of 1 / scale")
-        if float(iw.sum()) >= _SESSION_BIG:
-            raise ValueError("weights too large for fusion-blossom's 32-bit sums")
         return np.where(finite, iw, _SESSION_BIG).astype(np.int64)
+
+    @staticmethod
+    def _check_sum(finite_sum: int) -> None:
+        if finite_sum >= _SESSION_BIG:
+            raise ValueError("weights too large for fusion-blossom's 32-bit sums")
+
+    def _member_weights(self, weight: np.ndarray) -> np.ndarray:
+        """The groups' integer weights for ``weight``, converting only the members
+        whose weight changed since the last solve (most of a large component's
+        edges keep theirs from one solve to the next)."""
+        wm = weight[self._member]
+        moved = np.flatnonzero(wm != self._wm)
+        if moved.size == 0:
+            return self._gw
+        m = wm.size
+        if moved.size > m // 8:
+            iw = self._integers(wm)
+            isum = int(iw[np.isfinite(wm)].sum())
+            self._check_sum(isum)
+            gw = np.minimum.reduceat(iw, self._start)
+        else:
+            new = self._integers(wm[moved])
+            old = self._iw[moved]
+            isum = self._isum + int(new[np.isfinite(wm[moved])].sum())
+            isum -= int(old[np.isfinite(self._wm[moved])].sum())
+            self._check_sum(isum)
+            iw, gw = self._iw, self._gw  # this session's own arrays: update in place
+            iw[moved] = new
+            groups = np.unique(self._group_of[moved])
+            # The cheapest member of every group that moved, over all its members.
+            members, offsets = _segments(self._bounds, groups)
+            gw[groups] = np.minimum.reduceat(iw[members], offsets)
+        self._wm, self._iw, self._gw, self._isum = wm, iw, gw, isum
+        return gw
 
     def _build(self, weight: np.ndarray, odd: np.ndarray) -> None:
         import fusion_blossom as fb
@@ -709,9 +750,16 @@ class TJoinSession:
         self._exit = np.zeros(k, dtype=bool)
         self._exit[free_end] = gb[free_end] == n + 1
         self._n = n
-        iw = self._integers(weight[member])
+        self._bounds = np.append(start, member.size)
+        self._wm = weight[member]
+        iw = self._integers(self._wm)
+        self._isum = int(iw[np.isfinite(self._wm)].sum())
+        self._check_sum(self._isum)
         group_w = np.minimum.reduceat(iw, start)
+        # The weights the solver was built with (dynamic weights are relative to
+        # these), and the last solve's.
         self._group_w = group_w
+        self._iw, self._gw = iw, group_w.copy()
         edges = list(zip(ga.tolist(), vb.tolist(), group_w.tolist(), strict=True))
         n_total = n + int(free_end.sum())
         # Components of the ball without its free vertices: one with an odd count
@@ -767,8 +815,7 @@ class TJoinSession:
             bad = _unmatched(self._comp, self._comp_free, local_odd)
             if bad.size:
                 raise _Unmatchable(g.node_face[self._nodes[bad]])
-            iw = self._integers(weight[self._member])
-            group_w = np.minimum.reduceat(iw, self._start)
+            group_w = self._member_weights(weight)
             changed = np.flatnonzero(group_w != self._group_w)
             self._solver.clear()
             try:
@@ -801,11 +848,21 @@ class TJoinSession:
                 continue
             break
         # The cheapest member of each chosen group (the first of equals).
-        m = self._member.size
-        is_min = iw == group_w[self._group_of]
-        first_min = np.minimum.reduceat(np.where(is_min, np.arange(m), m), self._start)
-        used[self._member[first_min[chosen]]] = True
+        if chosen.size:
+            members, offsets = _segments(self._bounds, chosen)
+            sizes = np.diff(np.r_[offsets, members.size])
+            is_min = self._iw[members] == np.repeat(group_w[chosen], sizes)
+            first_min = np.minimum.reduceat(np.where(is_min, members, self._member.size), offsets)
+            used[self._member[first_min]] = True
         return used ^ neg
+
+
+def _segments(bounds: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``bounds[i]:bounds[i + 1]`` for every ``i`` in ``ids`` (non-empty),
+    concatenated, and where each segment starts in the result."""
+    sizes = bounds[ids + 1] - bounds[ids]
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    return np.repeat(bounds[ids] - offsets, sizes) + np.arange(int(sizes.sum())), offsets
 
 
 def _gather(order: np.ndarray, start: np.ndarray, ids: np.ndarray) -> np.ndarray:
@@ -935,8 +992,10 @@ class TJoinCache:
         radius = radius + float(delta[np.isfinite(delta)].max(initial=0.0))
         metric = self._unit_metric.get(c)
         if metric is None:
-            metric = self._unit_metric[c] = _metric(sub, np.ones(sub.u.size))
-        dist = dijkstra(metric, directed=False, indices=seeds, limit=radius, min_only=True)
+            metric = _metric(sub, np.ones(sub.u.size), symmetric=True)
+            metric.data[:] = 1.0  # parallel edges too
+            self._unit_metric[c] = metric
+        dist = dijkstra(metric, directed=True, indices=seeds, limit=radius, min_only=True)
         inside = np.isfinite(dist)
         inside[b] = True  # the boundary node is free anyway
         kept = prev_used & ~(inside[sub.u] & inside[sub.v])

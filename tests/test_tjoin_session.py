@@ -116,3 +116,86 @@ def test_cache_near_solves_are_tjoins_and_the_next_exact_solve_is_minimum(graph,
                 assert float(weight[used].sum()) == pytest.approx(best)
             else:
                 assert float(weight[used].sum()) >= best - 1e-9
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+@given(st.integers(0, 2**31 - 1), st.sampled_from([True, False]))
+def test_session_follows_a_few_weight_changes_at_a_time(seed, localize):
+    """Long runs of solves that change one to three weights each (the session
+    converts only those), on a graph with many parallel edges: every solve
+    weighs what a T-join built from scratch weighs."""
+    from fem_adapt.tjoin import fresh_tjoin
+
+    rng = np.random.default_rng(seed)
+    n = 30  # face nodes; node n is the boundary node
+    pairs = rng.integers(0, n, size=(60, 2))
+    pairs[:, 1] = np.where(pairs[:, 0] == pairs[:, 1], n, pairs[:, 1])
+    # Every pair three times: parallel edges whose cheapest member moves around.
+    u = np.repeat(pairs[:, 0], 3)
+    v = np.repeat(pairs[:, 1], 3)
+    k = u.size
+    weight = rng.choice([0.25, 0.5, 1.0, 2.0, 3.0], size=k)
+    odd = np.zeros(n + 1, dtype=bool)
+    odd[rng.choice(n, size=10, replace=False)] = True
+    g = StripGraph(
+        n_nodes=n + 1,
+        u=u,
+        v=v,
+        weight=weight.copy(),
+        label=np.arange(k),
+        face=np.zeros(k, dtype=np.int64),
+        odd=odd,
+    )
+    session = TJoinSession(g, 4, localize=localize, radius=1.0)
+    for _ in range(25):
+        moved = rng.choice(k, size=rng.integers(1, 4), replace=False)
+        weight[moved] = rng.choice([0.25, 0.5, 1.0, 2.0, 3.0, 8.0, np.inf, -1.0], size=moved.size)
+        if rng.random() < 0.3:
+            flip = rng.choice(n, size=2, replace=False)
+            odd[flip] ^= True
+        try:
+            expected = fresh_tjoin(g, weight, odd)
+        except _Unmatchable:
+            with pytest.raises(_Unmatchable):
+                session.solve(weight, odd)
+            continue
+        used = session.solve(weight, odd)
+        assert np.isfinite(weight[used]).all()
+        assert float(weight[used].sum()) == pytest.approx(float(weight[expected].sum()))
+        deg = np.bincount(u[used], minlength=n + 1) + np.bincount(v[used], minlength=n + 1)
+        assert np.array_equal((deg % 2 == 1)[:-1], odd[:-1])
+
+
+def test_session_refuses_weights_past_fusion_blossoms_sums_and_stays_usable():
+    """Weights whose integer sum could overflow raise ValueError (the search then
+    solves afresh), at the first solve and after a small change alike; a solve
+    with sane weights afterwards is still right."""
+    from fem_adapt.tjoin import _SESSION_BIG
+
+    n = 4
+    # Twelve more copies of the edge 0-4: enough edges that one change is
+    # converted on its own.
+    u = np.array([0, 1, 2, 0, 1] + [0] * 12)
+    v = np.array([1, 2, 3, 4, 4] + [4] * 12)
+    odd = np.array([True, False, False, True, False])
+    weight = np.ones(u.size)
+    g = StripGraph(
+        n_nodes=n + 1,
+        u=u,
+        v=v,
+        weight=weight,
+        label=np.arange(u.size),
+        face=np.zeros(u.size, dtype=np.int64),
+        odd=odd,
+    )
+    huge = weight.copy()
+    huge[2] = _SESSION_BIG  # times 2 (even integers) alone passes the limit
+    with pytest.raises(ValueError, match="too large"):
+        TJoinSession(g, 1, localize=False).solve(huge, odd)
+    session = TJoinSession(g, 1, localize=False)
+    assert float(weight[session.solve(weight, odd)].sum()) == 3.0  # the path 0-1-2-3
+    with pytest.raises(ValueError, match="too large"):
+        session.solve(huge, odd)
+    cheap = weight.copy()
+    cheap[[0, 1, 2]] = 0.5
+    assert float(cheap[session.solve(cheap, odd)].sum()) == 1.5
