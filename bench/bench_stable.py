@@ -3,7 +3,7 @@
 Run ``python bench/bench_stable.py`` (``--quick`` for sizes up to 1e5). Each round
 refines the same fixed region (S re-evaluated on the refined mesh), times a full
 stable round (formulate + solve + apply) and a full simple round on the same mesh
-side by side (alternating, twice when under 10 s, the minimum kept), and, up to
+side by side (alternating, twice, the minimum kept), and, up to
 2e4 quads, the stable MIP on the same problem. Then the same for the rounds of
 the adaptive L-shape loop with the stable refinement (Q1, Doerfler 0.5,
 anisotropic marks; each round's mesh, S and y-regions as the loop had them).
@@ -49,10 +49,12 @@ def measure(name, k, mesh, split, history, regions, c, milp_limit, rows):
     returns the stable round's output."""
     select = split if callable(split) else (lambda topo: split)
     stable_s, solve_s, simple_s = [], [], []
-    # Stable and simple rounds alternate, twice when they are quick, and the
-    # minimum of each is kept: on this VM the first large allocations of a
-    # round page-fault (the same quad_topology call takes 2.0 s, then 0.7 s
-    # at 1e6 faces), which would otherwise fall on whichever runs first.
+    # Stable and simple rounds alternate twice, and the minimum of each is kept:
+    # on this VM the first touch of fresh memory costs up to 7 s per GB (the
+    # host backs guest pages lazily; the same quad_topology call takes 2.0 s,
+    # then 0.7 s at 1e6 faces, and a 5e5-quad apply_stable 4.2 s, then 0.7 s),
+    # which would otherwise fall on whichever runs first: the stable round.
+    # Only a round that hit the time limit runs once.
     for _ in range(2):
         t0 = time.perf_counter()
         topo = quad_topology(mesh.p, mesh.t, check=history is None)
@@ -71,7 +73,7 @@ def measure(name, k, mesh, split, history, regions, c, milp_limit, rows):
         stable_s.append(t3 - t0)
         solve_s.append(t2 - t1)
         simple_s.append(s1 - s0)
-        if t3 - t0 > 10.0:
+        if not sol.optimal:
             break
     row = {
         "case": name,
@@ -186,8 +188,9 @@ def main(argv=None) -> int:
         "the edges crossing a fixed circle; 'L-shape adaptive': the rounds of the adaptive "
         "Q1 loop with the stable refinement (each round's mesh, S and y-regions as the loop "
         "had them). Stable and simple (Problem 6) rounds run on the same mesh and S "
-        "in turn, twice when the stable round takes under 10 s, and the minimum of each "
-        "is kept (the first large allocations of a round page-fault on this VM); "
+        "in turn, twice (once when the stable round hit its time limit), and the minimum "
+        "of each is kept: on this VM the first touch of fresh memory costs up to 7 s per "
+        "GB, which would fall on whichever runs first; "
         "the MIP (HiGHS, gap 0, "
         f"{args.milp_limit:.0f} s limit) solves the same stable problem up to 2e4 quads.\n\n"
         + table
