@@ -858,8 +858,8 @@ class TJoinSession:
 
 
 def _segments(bounds: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions ``bounds[i]:bounds[i + 1]`` for every ``i`` in ``ids`` (non-empty),
-    concatenated, and where each segment starts in the result."""
+    """Positions ``bounds[i]:bounds[i + 1]`` for every ``i`` in ``ids``, concatenated,
+    and where each segment starts in the result (for ``reduceat``: ``ids`` non-empty)."""
     sizes = bounds[ids + 1] - bounds[ids]
     offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     return np.repeat(bounds[ids] - offsets, sizes) + np.arange(int(sizes.sum())), offsets
@@ -867,10 +867,7 @@ def _segments(bounds: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def _gather(order: np.ndarray, start: np.ndarray, ids: np.ndarray) -> np.ndarray:
     """``order[start[i]:start[i + 1]]`` for every ``i`` in ``ids``, concatenated."""
-    lo = start[ids]
-    count = start[ids + 1] - lo
-    offset = np.repeat(lo - np.concatenate([[0], np.cumsum(count)[:-1]]), count)
-    return order[offset + np.arange(int(count.sum()))]
+    return order[_segments(start, ids)[0]]
 
 
 class TJoinCache:
