@@ -674,6 +674,20 @@ def _fill(a: np.ndarray, n: int) -> np.ndarray:
     return np.full(shape, np.nan)
 
 
+def _xdmf_attribute(a: np.ndarray) -> np.ndarray:
+    """``a`` (M, k) in a shape XDMF has an attribute type for.
+
+    XDMF knows scalars and 2-, 3-, 6- and 9-vectors per cell, and matrices (3-D
+    arrays); other widths, such as the 8 columns of ``param`` (four corners
+    times two coordinates), are written as (M, k / 2, 2) or (M, k, 1)
+    matrices. Readers that want the columns back reshape to (M, k).
+    """
+    if a.ndim == 2 and a.shape[1] not in (1, 2, 3, 6, 9):
+        k = a.shape[1]
+        return a.reshape(a.shape[0], k // 2, 2) if k % 2 == 0 else a[:, :, None]
+    return a
+
+
 def _meshio_mesh(
     mesh: MeshQuad1, data: Mapping[str, np.ndarray], fmt: str
 ) -> tuple[meshio.Mesh, list[str]]:
@@ -723,6 +737,8 @@ def _meshio_mesh(
         if s_sets:
             cell_data["subdomain"] = blocks(quad_tags, np.full(nl, -1, np.int32))
         for name, a in data.items():
+            if fmt == "xdmf":
+                a = _xdmf_attribute(a)
             cell_data[name] = blocks(a, _fill(a, nl))
     points = mesh.p.T
     if fmt != "medit":  # medit stores 2D points natively; the rest expect 3D

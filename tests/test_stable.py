@@ -471,7 +471,10 @@ def test_no_y_in_faces_that_are_not_parametric_squares():
     assert sol.objective > simple.objective
 
 
-def test_save_load_refine_again_is_identical(tmp_path):
+@pytest.mark.parametrize("suffix", [".vtu", ".vtk", ".xdmf"])
+def test_save_load_refine_again_is_identical(tmp_path, suffix):
+    """Every format that stores named cell data keeps the state (XDMF takes the
+    8-column arrays as matrices)."""
     mesh = jittered_grid(6, 5, seed=3)
     history, regions = None, None
     for k in range(2):
@@ -485,12 +488,14 @@ def test_save_load_refine_again_is_identical(tmp_path):
             regions=regions,
         )
         mesh, history, regions = out.mesh, out.history, out.regions
-    path = tmp_path / "state.vtu"
+    path = tmp_path / f"state{suffix}"
     save_state(path, mesh, history, regions)
     mesh2, history2, regions2 = load_state(path)
     np.testing.assert_array_equal(mesh2.t, mesh.t)
     np.testing.assert_array_equal(mesh2.p, mesh.p)
     np.testing.assert_array_equal(history2.param, history.param)
+    np.testing.assert_array_equal(history2.origin_corners, history.origin_corners)
+    np.testing.assert_array_equal(history2.origin, history.origin)
     np.testing.assert_array_equal(regions2.faces, regions.faces)
     np.testing.assert_array_equal(regions2.vertices, regions.vertices)
     topo = quad_topology(mesh.p, mesh.t)
@@ -502,6 +507,23 @@ def test_save_load_refine_again_is_identical(tmp_path):
     np.testing.assert_array_equal(direct.mesh.p, again.mesh.p)
     np.testing.assert_array_equal(direct.regions.faces, again.regions.faces)
     assert direct.refined.solution.objective == again.refined.solution.objective
+
+
+def test_cli_refine_writes_xdmf_that_load_state_continues(tmp_path):
+    """The refined mesh's own arrays (``param``, 8 columns) and the state go to
+    XDMF as matrices; load_state reads them back."""
+    from fem_adapt.io import write_mesh
+
+    src = tmp_path / "in.vtu"
+    write_mesh(src, grid(6, 6))
+    out = tmp_path / "out.xdmf"
+    code = main(["refine", str(src), "-o", str(out), "--split-where", "x < 0.4", "--quiet"])
+    assert code == 0
+    assert {p.name for p in tmp_path.iterdir()} == {"in.vtu", "out.xdmf", "out.h5"}
+    mesh, history, regions = load_state(out)
+    assert mesh.t.shape[1] > 36
+    assert history.param.shape == (2, 4, mesh.t.shape[1])
+    assert regions.n_regions > 0
 
 
 def test_cli_rounds_stable_and_simple(tmp_path):
