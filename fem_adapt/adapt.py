@@ -862,10 +862,18 @@ def _prepare_out(out, resume: bool) -> Path | None:
     return outdir
 
 
+def _umask_mode() -> int:
+    """The mode ``open`` gives new files (mkstemp's are owner-only)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def _atomic_write(path: Path, write: Callable[[Any], None], mode: str = "wb") -> None:
     """Write through ``write(file)`` into a temporary file, then rename it over ``path``."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     try:
+        os.fchmod(fd, _umask_mode())
         with os.fdopen(fd, mode) as f:
             write(f)
             f.flush()
@@ -881,6 +889,7 @@ def _atomic_write_path(path: Path, write: Callable[[str], None]) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     os.close(fd)
     try:
+        os.chmod(tmp, _umask_mode())
         write(tmp)
         os.replace(tmp, path)
     except BaseException:

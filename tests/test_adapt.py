@@ -460,3 +460,20 @@ def test_resume_with_fewer_rounds_is_an_error(case, tmp_path):
     # The same number of rounds recomputes the last (stopped) round only.
     again = adapt(case.problem, case.mesh, rounds=4, out=tmp_path, resume=True)
     assert len(again.rows) == 4
+
+
+def test_run_outputs_follow_the_umask(case, tmp_path):
+    """Round files are written through temporary files (owner-only by default);
+    the finished files get the mode the umask gives, as refine's do."""
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        adapt(case.problem, case.mesh, rounds=2, out=tmp_path)
+    finally:
+        os.umask(old)
+    files = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert files
+    modes = {p.relative_to(tmp_path).as_posix(): stat.S_IMODE(p.stat().st_mode) for p in files}
+    assert set(modes.values()) == {0o644}, modes
