@@ -471,6 +471,8 @@ def adapt(
     refine_fn = _refiner(refine, c, y_faces)
     outdir = _prepare_out(out, resume)
     state = _initial_state(mesh, outdir, resume, options, problem)
+    if state.round > 0:
+        _check_resumed_budget(state, problem, max_elements, max_dofs)
     rows: list[dict] = list(state.rows)
     if state.round >= rounds:
         raise AdaptError(
@@ -744,6 +746,30 @@ def _stop_after_refinement(solution, refined, max_elements, max_dofs) -> str | N
     return None
 
 
+def _check_resumed_budget(state: _State, problem, max_elements, max_dofs) -> None:
+    """A saved next mesh over this run's budget: an error, not a solve past it (a
+    run that is not resumed stops before solving such a mesh)."""
+    mesh = state.mesh
+    m = mesh.t.shape[1]
+    if max_elements is not None and m > max_elements:
+        raise AdaptError(
+            f"the saved run continues with {m} elements, over max_elements={max_elements}: "
+            "nothing to resume within this budget",
+            round=state.round,
+            stage="resume",
+        )
+    if max_dofs is not None:
+        element = getattr(problem, "skfem_element", None)
+        n = _n_dofs(element(), mesh) if callable(element) else None
+        if n is not None and n > max_dofs:
+            raise AdaptError(
+                f"the saved run continues with {n} DOFs, over max_dofs={max_dofs}: "
+                "nothing to resume within this budget",
+                round=state.round,
+                stage="resume",
+            )
+
+
 def _n_dofs(element, mesh: MeshQuad1) -> int:
     """DOFs of ``element`` on ``mesh`` without building a basis."""
     scalar = getattr(element, "elem", element)
@@ -907,7 +933,28 @@ def _json_value(v):
 
 def _options_json(options: AdaptOptions, problem) -> str:
     return json.dumps(
-        {"options": asdict(options), "problem": type(problem).__name__}, sort_keys=True
+        {
+            "options": asdict(options),
+            "problem": type(problem).__name__,
+            "element": getattr(problem, "element", None),
+        },
+        sort_keys=True,
+    )
+
+
+def _option_differences(saved: str, wanted: str) -> str:
+    """``key: saved X, this run Y`` for every option that differs."""
+    try:
+        a, b = json.loads(saved), json.loads(wanted)
+    except ValueError:
+        return f"saved {saved}, this run {wanted}"
+    flat_a = {**a.get("options", {}), **{k: v for k, v in a.items() if k != "options"}}
+    flat_b = {**b.get("options", {}), **{k: v for k, v in b.items() if k != "options"}}
+    keys = sorted(set(flat_a) | set(flat_b))
+    return "; ".join(
+        f"{k}: saved {flat_a.get(k)!r}, this run {flat_b.get(k)!r}"
+        for k in keys
+        if flat_a.get(k) != flat_b.get(k)
     )
 
 
@@ -1093,8 +1140,8 @@ def _initial_state(mesh, outdir, resume: bool, options: AdaptOptions, problem) -
                     continue
                 if str(data["options"]) != wanted:
                     raise AdaptError(
-                        f"{path} was written with other options ({data['options']}); "
-                        f"this run has {wanted}",
+                        f"{path} was written with other options: "
+                        f"{_option_differences(str(data['options']), wanted)}",
                         round=int(data["round"]),
                         stage="resume",
                     )

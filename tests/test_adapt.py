@@ -228,9 +228,44 @@ def test_killed_process_resumes(tmp_path):
 
 def test_resume_checks_the_options(case, tmp_path):
     adapt(case.problem, case.mesh, rounds=2, out=tmp_path)
-    with pytest.raises(AdaptError, match="other options") as info:
+    with pytest.raises(AdaptError, match="other options: theta: saved 0.5, this run 0.3$") as info:
         adapt(case.problem, case.mesh, rounds=4, out=tmp_path, resume=True, theta=0.3)
     assert info.value.stage == "resume"
+
+
+def test_resume_refuses_another_element(case, tmp_path):
+    """A Q1 run resumed with Q2 would mix two studies in one history."""
+    adapt(case.problem, case.mesh, rounds=2, out=tmp_path)
+    q2 = make_case("Q2")
+    with pytest.raises(AdaptError, match="element: saved 'Q1', this run 'Q2'") as info:
+        adapt(q2.problem, q2.mesh, rounds=4, out=tmp_path, resume=True)
+    assert info.value.stage == "resume"
+    assert len(read_csv(tmp_path / "history.csv")) == 2
+
+
+def test_resume_does_not_solve_past_a_smaller_budget(case, tmp_path):
+    """The saved next mesh is over the new max_dofs: an error at resume, before any
+    solve, instead of a solve past the budget (a run that is not resumed stops
+    before solving such a mesh)."""
+    first = adapt(case.problem, case.mesh, rounds=3, out=tmp_path)
+    # The last round stopped on its count, so a resume starts again from round 2's mesh.
+    last = int(first.rows[-1]["dofs"])
+    with pytest.raises(AdaptError, match=r"DOFs, over max_dofs=") as info:
+        adapt(case.problem, case.mesh, rounds=6, out=tmp_path, resume=True, max_dofs=last - 1)
+    assert info.value.stage == "resume"
+    with pytest.raises(AdaptError, match=r"elements, over max_elements=") as info:
+        adapt(
+            case.problem,
+            case.mesh,
+            rounds=6,
+            out=tmp_path,
+            resume=True,
+            max_elements=int(first.rows[-1]["elements"]) - 1,
+        )
+    assert len(read_csv(tmp_path / "history.csv")) == 3
+    # Within the budget it goes on.
+    more = adapt(case.problem, case.mesh, rounds=4, out=tmp_path, resume=True, max_dofs=10**6)
+    assert len(more.rows) == 4
 
 
 def test_fresh_run_replaces_old_outputs(case, tmp_path):
