@@ -487,6 +487,25 @@ def _print_stats(stats: dict, output: str) -> None:
         print(f"{key:<{width}}  {value}")
 
 
+def _round_path(out_path: Path, k: int) -> Path:
+    return out_path.with_name(f"{out_path.stem}_round{k}{out_path.suffix}")
+
+
+def _check_distinct_paths(input_path: str, out_path: Path, rounds: int, stats_json) -> None:
+    """No output may overwrite the input mesh or another output."""
+    named = [("-o", out_path)]
+    if rounds > 1:
+        named += [(f"round {k}", _round_path(out_path, k)) for k in range(1, rounds + 1)]
+    if stats_json:
+        named.append(("--stats-json", Path(stats_json)))
+    seen: dict[Path, str] = {Path(input_path).resolve(): "the input mesh"}
+    for what, path in named:
+        key = path.resolve()
+        if key in seen:
+            raise _UsageError(f"{what} {path} would overwrite {seen[key]}: choose another name")
+        seen[key] = f"{what} {path}"
+
+
 def _cmd_refine(args: argparse.Namespace) -> int:
     # Imported here so that --version and --help work even if a solver backend is broken.
     from .formulation import formulate
@@ -509,12 +528,13 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             "--split-edges names vertices of the input mesh, so it cannot be re-evaluated "
             "each round: with --rounds use --split-boundary or --split-where"
         )
+    out_path = Path(args.output)
+    _check_distinct_paths(args.input, out_path, args.rounds, args.stats_json)
     started = time.perf_counter()
     mesh = read_mesh(args.input)
     scheme = "three" if args.three else "simple"
     stable = args.stable and not args.three and not args.naive
     history, regions = None, None
-    out_path = Path(args.output)
     all_stats, staged = [], []
     try:
         for k in range(1, args.rounds + 1):
@@ -572,7 +592,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                 "max_angle_deg": report.max_angle_deg,
                 "valence_histogram": {str(v): n for v, n in report.valence_histogram.items()},
                 "input": str(args.input),
-                "output": str(args.output),
+                "output": str(_round_path(out_path, k) if args.rounds > 1 else out_path),
             }
             if stable:
                 stats["branch_nodes"] = int(solution.nodes)
@@ -582,7 +602,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             mesh, history, regions = refined.mesh, refined.history, next_regions
             data = state_cell_data(history, regions)
             if args.rounds > 1:
-                path_k = out_path.with_name(f"{out_path.stem}_round{k}{out_path.suffix}")
+                path_k = _round_path(out_path, k)
                 staged.append(stage_mesh(path_k, refined, cell_data=data))
         staged.append(stage_mesh(args.output, refined, cell_data=data))
         if args.stats_json:
@@ -605,7 +625,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
         for stats in all_stats:
             if args.rounds > 1:
                 print(f"round {stats['round']}")
-            _print_stats(stats, str(args.output))
+            _print_stats(stats, stats["output"])
     return EXIT_OK
 
 

@@ -731,3 +731,28 @@ def test_read_gmsh41_file_and_refine_a_named_boundary(tmp_path, capsys):
         mandatory_pairs=mesh.facets[:, mesh.boundaries["inlet"]].T,
         subdivision=2,
     )
+
+
+@pytest.mark.parametrize(
+    "kind", ["output is input", "stats is output", "stats is a round file", "output via ./"]
+)
+def test_cli_refuses_outputs_that_overwrite_the_input_or_each_other(tmp_path, capsys, kind):
+    good = tagged_grid(tmp_path / "good.vtu")
+    original = good.read_bytes()
+    out = tmp_path / "out.vtu"
+    extra = []
+    if kind == "output is input":
+        out = good
+    elif kind == "output via ./":
+        out = tmp_path / "." / "good.vtu"
+    elif kind == "stats is output":
+        extra = ["--stats-json", str(out)]
+    else:
+        extra = ["--rounds", "2", "--stats-json", str(tmp_path / "out_round2.vtu")]
+    before = files_in(tmp_path)
+    code, stdout, err = run(capsys, "refine", good, "-o", out, "--split-where", "x < 0.5", *extra)
+    assert code == 2, err
+    assert "would overwrite" in err and len(err.splitlines()) == 1
+    assert stdout == ""
+    assert files_in(tmp_path) == before
+    assert good.read_bytes() == original

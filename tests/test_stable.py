@@ -552,6 +552,9 @@ def test_cli_rounds_stable_and_simple(tmp_path):
     assert code == 0
     rounds = json.loads(stats.read_text())
     assert [r["round"] for r in rounds] == [1, 2, 3, 4]
+    assert [r["output"] for r in rounds] == [
+        str(tmp_path / f"out_round{k}.vtu") for k in range(1, 5)
+    ]
     assert all(r["formulation"] == "stable" for r in rounds)
     assert min(r["min_angle_deg"] for r in rounds) >= 44.9
     for k in range(1, 5):
