@@ -762,6 +762,16 @@ def _checked_data(cell_data: Mapping[str, np.ndarray] | None, m: int) -> dict[st
     return out
 
 
+def _state_hint(data: Mapping[str, np.ndarray]) -> str:
+    """What dropping ``data`` costs, when it holds a refinement history."""
+    if "origin" in data or "param" in data:
+        return (
+            " (the refinement history: fem_adapt.state.load_state cannot continue from "
+            "this file; write .vtu, .vtk or .xdmf for that)"
+        )
+    return ""
+
+
 def stage_mesh(
     path: str | os.PathLike,
     mesh,
@@ -789,12 +799,22 @@ def stage_mesh(
         if fmt == "su2":
             markers, labels = _numbered(skmesh.boundaries)
             if data or skmesh.subdomains:
-                logger.info("%s: SU2 stores no cell data or subdomains; not written", path)
+                logger.warning(
+                    "%s: SU2 stores no cell data or subdomains; not written%s",
+                    path,
+                    _state_hint(data),
+                )
             _write_su2(target, skmesh, markers, labels)
         else:
             mio, dropped = _meshio_mesh(skmesh, data, fmt)
             if dropped:
-                logger.info("%s: the %s format cannot store %s", path, fmt, "; ".join(dropped))
+                logger.warning(
+                    "%s: the %s format cannot store %s%s",
+                    path,
+                    fmt,
+                    "; ".join(dropped),
+                    _state_hint(data) if fmt not in _DATA_FORMATS else "",
+                )
             with _meshio_console() as buf:
                 meshio.write(target, mio, file_format=fmt)
     except ModuleNotFoundError as e:

@@ -756,3 +756,16 @@ def test_cli_refuses_outputs_that_overwrite_the_input_or_each_other(tmp_path, ca
     assert stdout == ""
     assert files_in(tmp_path) == before
     assert good.read_bytes() == original
+
+
+@pytest.mark.parametrize("suffix", [".msh", ".su2", ".mesh"])
+def test_cli_warns_when_the_format_drops_the_refinement_history(tmp_path, capsys, suffix):
+    good = tagged_grid(tmp_path / "good.vtu")
+    out = tmp_path / f"out{suffix}"
+    code, _, err = run(capsys, "refine", good, "-o", out, "--split-where", "x < 0.5")
+    assert code == 0, err
+    assert out.exists()
+    assert "WARNING" in err and "load_state cannot continue from this file" in err
+    # A format that keeps it says nothing.
+    code, _, err = run(capsys, "refine", good, "-o", tmp_path / "o.vtu", "--split-where", "x < 0.5")
+    assert code == 0 and "WARNING" not in err
