@@ -442,6 +442,12 @@ def test_cli_star_split_where(tmp_path, capsys):
     assert list(refined.subdomains) == ["1"]  # material tag inherited
 
 
+def only_history_warnings(err: str) -> bool:
+    """stderr holds nothing but the warning that the format drops the history."""
+    lines = err.splitlines()
+    return len(lines) == 1 and "load_state cannot continue from this file" in lines[0]
+
+
 @pytest.mark.parametrize(
     "extra, solver",
     [([], "tjoin"), (["--naive"], "naive"), (["--solver", "milp", "--time-limit", "30"], "milp")],
@@ -461,7 +467,7 @@ def test_cli_airfoil_split_boundary(tmp_path, capsys, extra, solver):
         stats,
         *extra,
     )
-    assert (code, err) == (0, "")
+    assert code == 0 and only_history_warnings(err), err
     data = json.loads(stats.read_text())
     assert data["solver"] == solver and data["mandatory"] == 64
     airfoil = read_mesh(AIRFOIL)
@@ -721,7 +727,7 @@ def test_read_gmsh41_file_and_refine_a_named_boundary(tmp_path, capsys):
     assert np.array_equal(mesh.boundaries["inlet"], mesh.boundaries["11"])
     out = tmp_path / "out.msh"
     code, _, err = run(capsys, "refine", path, "-o", out, "--split-boundary", "inlet")
-    assert (code, err) == (0, "")
+    assert code == 0 and only_history_warnings(err), err
     refined = read_mesh(out)
     assert len(refined.boundaries["inlet"]) == 2 * len(mesh.boundaries["inlet"])
     assert sorted(refined.subdomains) == ["5", "fluid"]
