@@ -327,7 +327,7 @@ def validate_refinement(
     *,
     reference=None,
     mandatory_pairs: np.ndarray | None = None,
-    y: int = 0,
+    y: int | None = None,
     rtol: float = 1e-12,
     subdivision: int | None = None,
 ) -> MeshReport:
@@ -356,8 +356,9 @@ def validate_refinement(
         input vertex indices, so none of the pairs may be an output edge. With
         ``reference`` the output is first checked to start with the input
         vertices, unmoved.
-    y : int
-        Number of y-configurations, recorded in the report.
+    y : int, optional
+        Number of y-configurations, recorded in the report (default: the
+        ``n_y_regions`` of a RefinedMesh, else 0).
     rtol : float
         Relative tolerance of the area and boundary-length comparisons.
     subdivision : int, optional
@@ -388,6 +389,8 @@ def validate_refinement(
             f"{np.round(cross[:, cells[0]], 12).tolist()} (orientation {topo.orientation:+d})"
         )
     _check_folds(topo)
+    if y is None:
+        y = int(getattr(refined, "n_y_regions", 0))
     report = _report(topo, y)
     ref_p = None
     if reference is not None:

@@ -147,9 +147,13 @@ def test_refined_meshquad1_and_tuple_inputs_are_accepted():
     mesh = grid(3, 3)
     refined, _ = refine(mesh, [0])
     a = validate_refinement(refined, reference=mesh)
-    b = validate_refinement(refined.mesh, reference=(mesh.p, mesh.t))
-    c = validate_refinement((refined.mesh.p, refined.mesh.t), reference=mesh)
+    # A RefinedMesh brings its y count; bare arrays are told it.
+    y = refined.n_y_regions
+    assert a.y == y > 0
+    b = validate_refinement(refined.mesh, reference=(mesh.p, mesh.t), y=y)
+    c = validate_refinement((refined.mesh.p, refined.mesh.t), reference=mesh, y=y)
     assert a == b == c
+    assert validate_refinement(refined.mesh, reference=mesh).y == 0
 
 
 def test_repeated_refinement_validates_against_the_original():
