@@ -444,6 +444,8 @@ def adapt(
     """
     if rounds < 1:
         raise InvalidProblemError(f"rounds must be >= 1, got {rounds}")
+    if not float(ratio) >= 1:  # before any output: mark would fail only in round 0
+        raise InvalidProblemError(f"ratio must be >= 1, got {ratio}")
     if mesh_format not in MESH_FORMATS:
         raise InvalidProblemError(f"mesh_format must be one of {MESH_FORMATS}, got {mesh_format!r}")
     if mesh_format == "xdmf" and write_meshes and out is not None:

@@ -68,6 +68,9 @@ EXIT_OK = 0
 EXIT_INTERNAL = 1
 EXIT_USAGE = 2
 
+#: ``fem-adapt run`` stops before this many DOFs when given no other budget.
+RUN_DEFAULT_DOFS = 1_000_000
+
 # Keys every --stats-json file has; scripts rely on them.
 STATS_KEYS = ("faces", "vertices", "splits", "y", "objective", "bound", "solver", "seconds")
 
@@ -235,6 +238,13 @@ def _count(text: str) -> int:
     return value
 
 
+def _at_least_one(text: str) -> float:
+    value = _positive(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {text!r}")
+    return value
+
+
 def _fraction(text: str) -> float:
     value = _positive(text)
     if value > 1:
@@ -259,7 +269,13 @@ def _add_run(sub, common) -> None:
     run.add_argument(
         "--uniform", action="store_true", help="refine every element 1-to-4 every round"
     )
-    run.add_argument("--max-dofs", type=_count, metavar="N", help="never solve more DOFs")
+    run.add_argument(
+        "--max-dofs",
+        type=_count,
+        metavar="N",
+        help=f"never solve more DOFs (default: {RUN_DEFAULT_DOFS} when neither "
+        "--max-elements nor --tol is given)",
+    )
     run.add_argument("--max-elements", type=_count, metavar="N", help="never solve more elements")
     run.add_argument("--rounds", type=_count, default=20, metavar="K", help="default: 20")
     run.add_argument("--tol", type=_positive, metavar="TOL", help="stop at estimate <= TOL")
@@ -278,7 +294,7 @@ def _add_run(sub, common) -> None:
     run.add_argument("--isotropic", action="store_true", help="split all edges of marked elements")
     run.add_argument(
         "--ratio",
-        type=_positive,
+        type=_at_least_one,
         default=2.0,
         metavar="R",
         help="directional indicators within this factor refine both directions (2)",
@@ -667,12 +683,21 @@ def load_case(name: str, element: str = "Q1"):
 def _cmd_run(args: argparse.Namespace) -> int:
     from .adapt import adapt, convergence_rate, plot_convergence
 
+    if args.uniform and args.stable:
+        raise _UsageError(
+            "--uniform splits every edge every round: there is nothing for --stable to choose"
+        )
     case = load_case(args.case, args.element)
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InvalidProblemError(f"--out {out}: cannot create the directory: {e}") from None
+    max_dofs = args.max_dofs
+    if max_dofs is None and args.max_elements is None and args.tol is None:
+        # The mesh grows 2.5 to 3 times a round: 20 rounds unbounded outgrow any memory.
+        max_dofs = RUN_DEFAULT_DOFS
+        logger.warning("no --max-dofs, --max-elements or --tol: stopping before %d DOFs", max_dofs)
     result = adapt(
         case.problem,
         case.mesh,
@@ -688,7 +713,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         tol=args.tol,
         rounds=args.rounds,
         max_elements=args.max_elements,
-        max_dofs=args.max_dofs,
+        max_dofs=max_dofs,
         exact_norm=case.exact_norm,
         out=out,
         resume=args.resume,

@@ -437,6 +437,8 @@ def test_cli_run(tmp_path, capsys):
         (["run", "lshape", "--out", "X", "--element", "Q3"], "invalid choice"),
         (["run", "lshape", "--out", "X", "--theta", "2"], "(0, 1]"),
         (["run", "lshape"], "--out"),
+        (["run", "lshape", "--out", "X", "--ratio", "0.5"], "expected a number >= 1"),
+        (["run", "lshape", "--out", "X", "--uniform", "--stable"], "nothing for --stable"),
     ],
 )
 def test_cli_run_errors(tmp_path, capsys, args, message):
@@ -512,3 +514,25 @@ def test_run_outputs_follow_the_umask(case, tmp_path):
     assert files
     modes = {p.relative_to(tmp_path).as_posix(): stat.S_IMODE(p.stat().st_mode) for p in files}
     assert set(modes.values()) == {0o644}, modes
+
+
+def test_cli_run_without_a_budget_stops_at_the_default_one(tmp_path, capsys, monkeypatch):
+    import fem_adapt.cli as cli
+
+    monkeypatch.setattr(cli, "RUN_DEFAULT_DOFS", 300)
+    out = tmp_path / "o"
+    assert main(["run", "lshape", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "no --max-dofs, --max-elements or --tol: stopping before 300 DOFs" in err
+    rows = read_csv(out / "history.csv")
+    assert rows[-1]["stop"] == "max_dofs"
+    assert all(int(r["dofs"]) <= 300 for r in rows)
+    # Any budget of one's own replaces it.
+    assert main(["run", "lshape", "--out", str(out), "--rounds", "2", "--quiet"]) == 0
+    assert "stopping before" not in capsys.readouterr().err
+
+
+def test_adapt_checks_ratio_before_writing_anything(case, tmp_path):
+    with pytest.raises(InvalidProblemError, match="ratio must be >= 1, got 0.5"):
+        adapt(case.problem, case.mesh, rounds=2, out=tmp_path / "o", ratio=0.5)
+    assert not (tmp_path / "o").exists()
