@@ -856,12 +856,9 @@ def _name(fn) -> str:
 
 
 def _min_angle_deg(mesh: MeshQuad1) -> float:
-    x = mesh.p[:, mesh.t]
-    nxt = np.roll(x, -1, axis=1) - x
-    prv = np.roll(x, 1, axis=1) - x
-    cross = nxt[0] * prv[1] - nxt[1] * prv[0]
-    dot = np.einsum("ikm,ikm->km", nxt, prv)
-    return float(np.degrees(np.arctan2(np.abs(cross), dot).min()))
+    from .validate import _corner_angles
+
+    return float(np.degrees(_corner_angles(mesh.p, mesh.t).min()))
 
 
 # ---------------------------------------------------------------------------

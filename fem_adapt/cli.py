@@ -503,6 +503,31 @@ def _print_stats(stats: dict, output: str) -> None:
         print(f"{key:<{width}}  {value}")
 
 
+#: ``refine`` warns when output corners are this sharp and much sharper than the input's.
+THIN_ANGLE_DEG = 5.0
+
+
+def _warn_thin(before, after, k: int) -> None:
+    """Warn when the refinement made corners far sharper than the input had
+    (y-configurations put into thin quads)."""
+    from .validate import _corner_angles
+
+    angles_in = np.degrees(_corner_angles(before.p, before.t).min(axis=0))
+    angles_out = np.degrees(_corner_angles(after.p, after.t).min(axis=0))
+    worst_in, worst_out = float(angles_in.min()), float(angles_out.min())
+    if worst_out < THIN_ANGLE_DEG and worst_out < 0.5 * worst_in:
+        logger.warning(
+            "round %d: the refined mesh has corner angles down to %.3g deg (%d cells under "
+            "%g deg; the input's smallest is %.3g deg): y-configurations in thin quads; "
+            "a larger -c makes them dearer",
+            k,
+            worst_out,
+            int((angles_out < THIN_ANGLE_DEG).sum()),
+            THIN_ANGLE_DEG,
+            worst_in,
+        )
+
+
 def _round_path(out_path: Path, k: int) -> Path:
     return out_path.with_name(f"{out_path.stem}_round{k}{out_path.suffix}")
 
@@ -578,6 +603,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                 refined = apply_refinement(mesh, solution, history=history)
                 next_regions = None
             logger.info("round %d solved: %s", k, solution.summary())
+            _warn_thin(mesh, refined.mesh, k)
             report = validate_refinement(
                 refined,
                 reference=mesh,

@@ -442,10 +442,16 @@ def test_cli_star_split_where(tmp_path, capsys):
     assert list(refined.subdomains) == ["1"]  # material tag inherited
 
 
-def only_history_warnings(err: str) -> bool:
-    """stderr holds nothing but the warning that the format drops the history."""
+HISTORY_WARNING = "load_state cannot continue from this file"
+THIN_WARNING = "y-configurations in thin quads"
+
+
+def only_history_warnings(err: str, *more: str) -> bool:
+    """stderr holds the warning that the format drops the history, the warnings
+    ``more``, one line each, and nothing else."""
     lines = err.splitlines()
-    return len(lines) == 1 and "load_state cannot continue from this file" in lines[0]
+    wanted = [HISTORY_WARNING, *more]
+    return len(lines) == len(wanted) and all(any(w in line for line in lines) for w in wanted)
 
 
 @pytest.mark.parametrize(
@@ -467,9 +473,12 @@ def test_cli_airfoil_split_boundary(tmp_path, capsys, extra, solver):
         stats,
         *extra,
     )
-    assert code == 0 and only_history_warnings(err), err
+    # Without -c the y-configurations go into the airfoil's boundary-layer quads.
+    thin = () if solver == "naive" else (THIN_WARNING,)
+    assert code == 0 and only_history_warnings(err, *thin), err
     data = json.loads(stats.read_text())
-    assert data["solver"] == solver and data["mandatory"] == 64
+    assert data["solver"] == solver
+    assert (data["min_angle_deg"] < 1.0) == bool(thin) and data["mandatory"] == 64
     airfoil = read_mesh(AIRFOIL)
     refined = read_mesh(out)
     assert len(refined.boundaries["airfoil"]) == 128
@@ -775,3 +784,14 @@ def test_cli_warns_when_the_format_drops_the_refinement_history(tmp_path, capsys
     # A format that keeps it says nothing.
     code, _, err = run(capsys, "refine", good, "-o", tmp_path / "o.vtu", "--split-where", "x < 0.5")
     assert code == 0 and "WARNING" not in err
+
+
+def test_cli_warns_when_y_configurations_make_thin_quads_degenerate(tmp_path, capsys):
+    """The airfoil's boundary-layer quads are thin: a y there leaves corners of
+    hundredths of a degree. refine says so; a larger c avoids them."""
+    out = tmp_path / "air.vtu"
+    code, _, err = run(capsys, "refine", AIRFOIL, "-o", out, "--split-boundary", "1", "-c", "10")
+    assert code == 0
+    assert THIN_WARNING in err and "input's smallest is 53.9 deg" in err
+    code, _, err = run(capsys, "refine", AIRFOIL, "-o", out, "--split-boundary", "1", "-c", "100")
+    assert code == 0 and err == ""
