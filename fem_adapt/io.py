@@ -536,10 +536,20 @@ class StagedWrite:
             self.discard()
 
 
-def _staging_dir(path: Path) -> Path:
+def _check_target(path: Path) -> None:
+    """A file name in an existing directory (checked before the format, whose
+    complaint about a directory's missing extension would be beside the point)."""
+    if path.is_dir():
+        raise MeshWriteError(f"{path}: cannot write: it is a directory, expected a file name")
     parent = path.parent
     if not parent.is_dir():
-        raise MeshWriteError(f"{path}: cannot write: directory {parent} does not exist")
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise MeshWriteError(f"{path}: cannot write: {parent} {what}")
+
+
+def _staging_dir(path: Path) -> Path:
+    _check_target(path)
+    parent = path.parent
     try:
         # Same directory as the target, so that os.replace is a rename.
         return Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".part", dir=parent))
@@ -789,6 +799,7 @@ def stage_mesh(
     path = Path(path)
     skmesh, data = _split_input(mesh)
     data.update(_checked_data(cell_data, skmesh.t.shape[1]))
+    _check_target(path)
     fmt = _format_of(path, file_format, writing=True)
     if fmt in _NO_QUAD_FORMATS:
         raise MeshWriteError(f"{path}: the {fmt} format cannot store quad cells")

@@ -364,7 +364,7 @@ def test_staged_write_is_invisible_until_commit(tmp_path):
 
 def test_write_errors(tmp_path):
     mesh = grid(2, 2)
-    with pytest.raises(MeshWriteError, match="directory .*nodir does not exist"):
+    with pytest.raises(MeshWriteError, match="nodir does not exist"):
         write_mesh(tmp_path / "nodir" / "a.vtu", mesh)
     with pytest.raises(MeshWriteError, match="unknown extension '.xyz'"):
         write_mesh(tmp_path / "a.xyz", mesh)
@@ -795,3 +795,24 @@ def test_cli_warns_when_y_configurations_make_thin_quads_degenerate(tmp_path, ca
     assert THIN_WARNING in err and "input's smallest is 53.9 deg" in err
     code, _, err = run(capsys, "refine", AIRFOIL, "-o", out, "--split-boundary", "1", "-c", "100")
     assert code == 0 and err == ""
+
+
+@pytest.mark.parametrize("kind", ["a directory", "under a file"])
+def test_cli_output_path_that_cannot_be_a_file(tmp_path, capsys, kind):
+    good = tagged_grid(tmp_path / "good.vtu")
+    if kind == "a directory":
+        (tmp_path / "adir").mkdir()
+        out, expected = tmp_path / "adir", "it is a directory, expected a file name"
+    else:
+        (tmp_path / "afile").write_text("x")
+        out, expected = tmp_path / "afile" / "x.vtu", "afile is not a directory"
+    code, _, err = run(capsys, "refine", good, "-o", out, "--split-where", "x < 0.5")
+    assert code == 2 and expected in err and len(err.splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan"])
+def test_cli_time_limit_must_be_positive_with_one_message(tmp_path, capsys, value):
+    good = tagged_grid(tmp_path / "good.vtu")
+    argv = ["refine", good, "-o", tmp_path / "o.vtu", "--split-where", "x < 0.5"]
+    code, _, err = run(capsys, *argv, f"--time-limit={value}")
+    assert code == 2 and f"expected a finite number > 0, got '{value}'" in err, err
