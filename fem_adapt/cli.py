@@ -215,6 +215,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="baseline: split every strip holding an edge of S instead of optimising",
     )
     refine.add_argument(
+        "--y-max-aspect",
+        type=_at_least_one,
+        metavar="A",
+        help="no y-configuration in quads whose aspect ratio exceeds A (thin quads: a y "
+        "there leaves very sharp corners); re-evaluated each round",
+    )
+    refine.add_argument(
         "--time-limit",
         type=_positive,
         default=60.0,
@@ -522,7 +529,7 @@ def _warn_thin(before, after, k: int) -> None:
         logger.warning(
             "round %d: the refined mesh has corner angles down to %.3g deg (%d cells under "
             "%g deg; the input's smallest is %.3g deg): y-configurations in thin quads; "
-            "a larger -c makes them dearer",
+            "--y-max-aspect keeps them out of thin quads, a larger -c makes them dearer",
             k,
             worst_out,
             int((angles_out < THIN_ANGLE_DEG).sum()),
@@ -559,7 +566,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     from .stable import refine_stable
     from .state import state_cell_data
     from .templates import apply_refinement
-    from .validate import validate_refinement
+    from .validate import aspect_ratios, validate_refinement
 
     if not (args.split_edges or args.split_boundary or args.split_where):
         raise _UsageError(
@@ -584,11 +591,15 @@ def _cmd_refine(args: argparse.Namespace) -> int:
         for k in range(1, args.rounds + 1):
             topo = quad_topology(mesh.p, mesh.t, check=False)  # read_mesh / refine checked it
             split = _mandatory(args, mesh, topo)
+            no_y = None
+            if args.y_max_aspect is not None:
+                no_y = aspect_ratios(mesh.p, mesh.t) > args.y_max_aspect
             if stable:
                 out = refine_stable(
                     mesh,
                     split,
                     c=args.c,
+                    no_y=no_y,
                     history=history,
                     regions=regions,
                     method=args.solver,
@@ -598,7 +609,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                 refined, solution = out.refined, out.refined.solution
                 next_regions = out.regions
             else:
-                problem = formulate(topo, split, c=args.c, scheme=scheme)
+                problem = formulate(topo, split, c=args.c, scheme=scheme, no_y=no_y)
                 if args.naive:
                     solution = naive_solution(problem)
                 else:
@@ -630,6 +641,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                 "scheme": scheme,
                 "formulation": "stable" if stable else ("naive" if args.naive else "simple"),
                 "c": float(args.c),
+                "y_max_aspect": args.y_max_aspect,
                 "mandatory": int(split.sum()),
                 "input_faces": topo.n_faces,
                 "input_vertices": topo.n_vertices,

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 from .errors import InvalidMeshError, _preview
 from .topology import QuadTopology, check_quad_mesh, corner_cross_products, quad_topology
 
-__all__ = ["MeshReport", "mesh_report", "validate_refinement"]
+__all__ = ["MeshReport", "aspect_ratios", "mesh_report", "validate_refinement"]
 
 logger = logging.getLogger(__name__)
 
@@ -120,6 +120,23 @@ def _corner_angles(p: np.ndarray, t: np.ndarray) -> np.ndarray:
     cross = nxt[0] * prv[1] - nxt[1] * prv[0]
     dot = np.einsum("ikm,ikm->km", nxt, prv)
     return np.arctan2(np.abs(cross), dot)
+
+
+def aspect_ratios(p: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Aspect ratio of each quad, shape (M,): the longer over the shorter of the
+    mean lengths of its two pairs of opposite sides (1 for a square).
+
+    A y-configuration in a quad of large aspect ratio leaves very sharp corners
+    (0.006 degrees in the boundary layer of the bundled airfoil C-grid), so
+    ``no_y=aspect_ratios(p, t) > A`` keeps them out of thin quads.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    t = np.asarray(t, dtype=np.int64)
+    x = p[:, t]  # (2, 4, M)
+    side = np.linalg.norm(np.roll(x, -1, axis=1) - x, axis=0)  # side k from corner k
+    a = side[0] + side[2]
+    b = side[1] + side[3]
+    return np.maximum(a, b) / np.minimum(a, b)
 
 
 def _cell_areas(p: np.ndarray, t: np.ndarray) -> np.ndarray:

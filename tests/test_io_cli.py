@@ -816,3 +816,14 @@ def test_cli_time_limit_must_be_positive_with_one_message(tmp_path, capsys, valu
     argv = ["refine", good, "-o", tmp_path / "o.vtu", "--split-where", "x < 0.5"]
     code, _, err = run(capsys, *argv, f"--time-limit={value}")
     assert code == 2 and f"expected a finite number > 0, got '{value}'" in err, err
+
+
+def test_cli_y_max_aspect_keeps_y_configurations_out_of_thin_quads(tmp_path, capsys):
+    out, stats = tmp_path / "air.vtu", tmp_path / "air.json"
+    argv = ["refine", AIRFOIL, "-o", out, "--split-boundary", "1", "-c", "10"]
+    code, _, err = run(capsys, *argv, "--y-max-aspect", "2", "--stats-json", stats)
+    assert code == 0 and err == ""
+    data = json.loads(stats.read_text())
+    assert data["y_max_aspect"] == 2 and data["y"] > 0 and data["min_angle_deg"] > 20
+    code, _, err = run(capsys, *argv, "--y-max-aspect", "0.5")
+    assert code == 2 and "expected a number >= 1" in err

@@ -354,3 +354,43 @@ def test_not_a_mesh():
 def test_meshquad1_report_matches_tuple():
     m = jittered_grid(3, 3, seed=2)
     assert mesh_report(m) == mesh_report((m.p, m.t)) == mesh_report(MeshQuad1(m.p, m.t))
+
+
+def test_aspect_ratios_of_rectangles_and_their_rotations():
+    from fem_adapt.validate import aspect_ratios
+
+    p = np.array(
+        [[0.0, 4.0, 4.0, 0.0, 5.0, 6.0, 6.0, 5.0], [0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0]]
+    )
+    t = np.array([[0, 1, 2, 3], [4, 5, 6, 7]]).T
+    np.testing.assert_allclose(aspect_ratios(p, t), [4.0, 1.0])
+    # Where the cell starts, and a rotation of the plane, change nothing.
+    np.testing.assert_allclose(aspect_ratios(p, np.roll(t, 1, axis=0)), [4.0, 1.0])
+    c, s = np.cos(0.7), np.sin(0.7)
+    np.testing.assert_allclose(aspect_ratios(np.array([[c, -s], [s, c]]) @ p, t), [4.0, 1.0])
+
+
+def test_no_y_in_thin_quads_keeps_the_airfoils_corners():
+    """With y barred from quads of aspect ratio over 2, the airfoil's refinement
+    places every y in a quad of aspect ratio at most 2 and keeps corners of
+    tens of degrees (0.006 degrees without)."""
+    from pathlib import Path
+
+    from fem_adapt.io import read_mesh
+    from fem_adapt.templates import apply_refinement
+    from fem_adapt.validate import aspect_ratios
+
+    mesh = read_mesh(Path(__file__).parent / "data" / "n0012_113-33.su2")
+    topo = quad_topology(mesh.p, mesh.t)
+    split = np.zeros(topo.n_edges, dtype=bool)
+    split[mesh.boundaries["airfoil"]] = True
+    aspect = aspect_ratios(mesh.p, mesh.t)
+    free = solve(formulate(topo, split, c=10.0))
+    barred = solve(formulate(topo, split, c=10.0, no_y=aspect > 2))
+    assert barred.y.size and np.all(aspect[barred.y[:, 0]] <= 2)
+    assert np.any(aspect[free.y[:, 0]] > 2)
+    angle = {
+        name: mesh_report(apply_refinement(mesh, sol).mesh).min_angle_deg
+        for name, sol in (("free", free), ("barred", barred))
+    }
+    assert angle["barred"] > 20 > 1 > angle["free"], angle
