@@ -495,7 +495,12 @@ def _print_stats(stats: dict, output: str) -> None:
     rows = [
         ("input", f"{stats['input_faces']} faces, {stats['input_vertices']} vertices"),
         ("output", f"{stats['faces']} faces, {stats['vertices']} vertices"),
-        ("S", f"{stats['mandatory']} mandatory edges ({stats['scheme']} scheme)"),
+        (
+            "S",
+            f"{stats['mandatory']} mandatory edges "
+            f"({'3' if stats['scheme'] == 'three' else '2'}-refinement, "
+            f"{stats['formulation']} formulation)",
+        ),
         ("splits", str(stats["splits"])),
         ("y", f"{stats['y']} (c = {stats['c']:g})"),
         (
