@@ -752,20 +752,15 @@ def _check_resumed_budget(state: _State, problem, max_elements, max_dofs) -> Non
     """A saved next mesh over this run's budget: an error, not a solve past it (a
     run that is not resumed stops before solving such a mesh)."""
     mesh = state.mesh
-    m = mesh.t.shape[1]
-    if max_elements is not None and m > max_elements:
-        raise AdaptError(
-            f"the saved run continues with {m} elements, over max_elements={max_elements}: "
-            "nothing to resume within this budget",
-            round=state.round,
-            stage="resume",
-        )
-    if max_dofs is not None:
-        element = getattr(problem, "skfem_element", None)
-        n = _n_dofs(element(), mesh) if callable(element) else None
-        if n is not None and n > max_dofs:
+    element = getattr(problem, "skfem_element", None)
+    over = [("elements", mesh.t.shape[1], max_elements)]
+    if callable(element):
+        over.append(("DOFs", _n_dofs(element(), mesh), max_dofs))
+    for what, n, limit in over:
+        if limit is not None and n > limit:
+            name = "max_elements" if what == "elements" else "max_dofs"
             raise AdaptError(
-                f"the saved run continues with {n} DOFs, over max_dofs={max_dofs}: "
+                f"the saved run continues with {n} {what}, over {name}={limit}: "
                 "nothing to resume within this budget",
                 round=state.round,
                 stage="resume",
