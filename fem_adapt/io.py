@@ -159,6 +159,8 @@ def _meshio_reason(error: BaseException, buf: _stdio.StringIO) -> str:
         lines = [ln.strip() for ln in buf.getvalue().splitlines() if ln.strip()]
         lines = [ln for ln in lines if not ln.startswith(("Error:", "Couldn't read"))]
         return _one_line(" ".join(lines)) or "not a valid file of this format"
+    if isinstance(error, ValueError) and "need at least one array to concatenate" in str(error):
+        return "it holds no cells"  # meshio's VTU reader concatenates the (empty) cell blocks
     return _one_line(error) or type(error).__name__
 
 

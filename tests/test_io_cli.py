@@ -827,3 +827,10 @@ def test_cli_y_max_aspect_keeps_y_configurations_out_of_thin_quads(tmp_path, cap
     assert data["y_max_aspect"] == 2 and data["y"] > 0 and data["min_angle_deg"] > 20
     code, _, err = run(capsys, *argv, "--y-max-aspect", "0.5")
     assert code == 2 and "expected a number >= 1" in err
+
+
+def test_reading_a_vtu_without_cells_says_so(tmp_path):
+    path = tmp_path / "empty.vtu"
+    meshio.write(path, meshio.Mesh(np.zeros((3, 3)), [("quad", np.zeros((0, 4), dtype=int))]))
+    with pytest.raises(MeshReadError, match="empty.vtu: .*it holds no cells"):
+        read_mesh(path)
