@@ -599,6 +599,12 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             no_y = None
             if args.y_max_aspect is not None:
                 no_y = aspect_ratios(mesh.p, mesh.t) > args.y_max_aspect
+                if regions is not None and regions.n_regions:
+                    # A y-region's three quads are the pieces of a y, thin or not, and
+                    # a bar on them would also bar y from their 2 x 2 grid once opened
+                    # (formulate_stable), which may leave no refinement at all. Their
+                    # y went into a quad that passed the bar, and so do its grid cells.
+                    no_y[regions.faces.ravel()] = False
             if stable:
                 out = refine_stable(
                     mesh,

@@ -308,6 +308,8 @@ def formulate_stable(
     mesh : MeshQuad1, (p, t) or QuadTopology
     split, c, forbid, no_y
         As in :func:`~fem_adapt.formulation.formulate` (costs per face here).
+        ``no_y`` on a y-region's first face also bars y from the cells of its
+        2 x 2 grid once opened, which can leave no stable refinement at all.
     history : MeshHistory, optional
         Parametric corners of the faces; None means ``mesh`` is the original.
     regions : YRegions, optional

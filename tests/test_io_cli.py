@@ -834,3 +834,32 @@ def test_reading_a_vtu_without_cells_says_so(tmp_path):
     meshio.write(path, meshio.Mesh(np.zeros((3, 3)), [("quad", np.zeros((0, 4), dtype=int))]))
     with pytest.raises(MeshReadError, match="empty.vtu: .*it holds no cells"):
         read_mesh(path)
+
+
+def test_cli_y_max_aspect_over_stable_rounds_keeps_regions_openable(tmp_path, capsys):
+    """Round 2 on: the bar leaves y-regions alone (their quads are a y's pieces;
+    barring them would bar their grids too and leave no stable refinement), and
+    the corners stay over 20 degrees round after round."""
+    stats = tmp_path / "s.json"
+    code, _, err = run(
+        capsys,
+        "refine",
+        AIRFOIL,
+        "-o",
+        tmp_path / "air.vtu",
+        "--split-boundary",
+        "1",
+        "-c",
+        "10",
+        "--y-max-aspect",
+        "2",
+        "--rounds",
+        "3",
+        "--stats-json",
+        stats,
+    )
+    assert code == 0, err
+    rounds = json.loads(stats.read_text())
+    assert [r["formulation"] for r in rounds] == ["stable"] * 3
+    assert rounds[-1]["opened"] > 0
+    assert min(r["min_angle_deg"] for r in rounds) > 20
