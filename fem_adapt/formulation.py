@@ -133,32 +133,46 @@ def region_costs(
     return np.where(mask.astype(bool), float(inside), float(outside))
 
 
-def _edge_mask(topo: QuadTopology, value, name: str) -> np.ndarray:
-    n = topo.n_edges
+def _index_mask(n: int, value, name: str, what: str = "edge") -> np.ndarray:
+    """(n,) bool mask from a bool mask of shape (n,) or 1-D integer ids 0..n-1."""
     if value is None:
         return np.zeros(n, dtype=bool)
     arr = np.asarray(value)
     if arr.dtype == bool:
         if arr.shape != (n,):
             raise InvalidProblemError(
-                f"{name} as a mask must have shape ({n},) (one per edge), got {arr.shape}"
+                f"{name} as a mask must have shape ({n},) (one per {what}), got {arr.shape}"
             )
         return arr.copy()
     if arr.size == 0:
         return np.zeros(n, dtype=bool)
     if not np.issubdtype(arr.dtype, np.integer):
         raise InvalidProblemError(
-            f"{name} must be edge indices (integers) or a bool mask, got dtype {arr.dtype}"
+            f"{name} must be {what} indices (integers) or a bool mask, got dtype {arr.dtype}"
         )
-    arr = arr.ravel()
+    if arr.ndim != 1:
+        raise InvalidProblemError(
+            f"{name} must be 1-D {what} indices or a bool mask of shape ({n},), got shape "
+            f"{arr.shape}"
+            + (" (vertex pairs? look them up as edges first)" if what == "edge" else "")
+        )
+    if n > 2 and arr.size == n and np.isin(arr, (0, 1)).all():
+        raise InvalidProblemError(
+            f"{name} looks like a 0/1 mask of length {n} given as integers, which would "
+            f"mean {what}s 0 and 1; pass it as a bool mask (.astype(bool)) or as indices"
+        )
     bad = (arr < 0) | (arr >= n)
     if bad.any():
         raise InvalidProblemError(
-            f"{name}: edge ids {_preview(arr[bad])} out of range, expected 0..{n - 1}"
+            f"{name}: {what} ids {_preview(arr[bad])} out of range, expected 0..{n - 1}"
         )
     mask = np.zeros(n, dtype=bool)
     mask[arr] = True
     return mask
+
+
+def _edge_mask(topo: QuadTopology, value, name: str) -> np.ndarray:
+    return _index_mask(topo.n_edges, value, name)
 
 
 def _y_costs(topo: QuadTopology, c) -> np.ndarray:
@@ -229,24 +243,7 @@ def formulate(
         raise InfeasibleRefinementError(
             "edges are both mandatory and forbidden", faces=topo.edge_faces[0, edges], edges=edges
         )
-    m = topo.n_faces
-    if no_y is None:
-        allow_y = np.ones(m, dtype=bool)
-    else:
-        arr = np.asarray(no_y)
-        if arr.dtype == bool:
-            if arr.shape != (m,):
-                raise InvalidProblemError(f"no_y mask must have shape ({m},), got {arr.shape}")
-            allow_y = ~arr
-        else:
-            arr = arr.astype(np.int64).ravel()
-            bad = (arr < 0) | (arr >= m)
-            if bad.any():
-                raise InvalidProblemError(
-                    f"no_y: face ids {_preview(arr[bad])} out of range, expected 0..{m - 1}"
-                )
-            allow_y = np.ones(m, dtype=bool)
-            allow_y[arr] = False
+    allow_y = ~_index_mask(topo.n_faces, no_y, "no_y", "face")
     problem = RefinementProblem(
         topology=topo,
         mandatory=mandatory,

@@ -42,7 +42,7 @@ import numpy as np
 from scipy.optimize import Bounds, milp
 
 from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError, _preview
-from .formulation import RefinementProblem, formulate, indicators
+from .formulation import RefinementProblem, _index_mask, formulate, indicators
 from .milp import RowBuilder
 from .solution import relative_gap, solution_summary
 from .stripgraph import TURN, StripGraph
@@ -358,13 +358,7 @@ def formulate_stable(
         forbidden[diag] = True
     if not mandatory.any() and not (state == OPEN).any():
         raise InvalidProblemError("the mandatory set S is empty: nothing to refine")
-    no_y_mask = np.zeros(m, dtype=bool)
-    if no_y is not None:
-        arr = np.asarray(no_y)
-        if arr.dtype == bool:
-            no_y_mask |= arr
-        else:
-            no_y_mask[arr.astype(np.int64)] = True
+    no_y_mask = _index_mask(m, no_y, "no_y", "face")
     user_no_y = no_y_mask.copy()
     region_of, _ = regions.face_role(m)
     no_y_mask |= region_of >= 0

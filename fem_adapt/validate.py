@@ -271,6 +271,7 @@ def _check_mandatory(
     pairs: np.ndarray,
     reference_p: np.ndarray | None,
     subdivision: int | None,
+    reference_topo: QuadTopology | None = None,
 ) -> None:
     p = topo.p
     n = topo.n_vertices
@@ -279,7 +280,12 @@ def _check_mandatory(
         return
     if not np.issubdtype(pairs.dtype, np.integer):
         raise InvalidMeshError(f"mandatory_pairs must be integer vertex indices, got {pairs.dtype}")
-    pairs = pairs.astype(np.int64).reshape(-1, 2)
+    if pairs.shape == (2,):
+        pairs = pairs[None, :]
+    if pairs.ndim != 2 or pairs.shape[1] != 2:
+        hint = " (vertex pairs as columns? pass mesh.facets[:, S].T)" if pairs.shape[0] == 2 else ""
+        raise InvalidMeshError(f"mandatory_pairs must have shape (K, 2), got {pairs.shape}{hint}")
+    pairs = pairs.astype(np.int64)
     if reference_p is not None:
         n_ref = reference_p.shape[1]
         limit = n_ref
@@ -308,6 +314,16 @@ def _check_mandatory(
             f"(pair {rows[0]}: {pairs[rows[0]].tolist()})"
         )
     lo, hi = pairs.min(axis=1), pairs.max(axis=1)
+    if reference_topo is not None:
+        n_ref = reference_topo.n_vertices
+        ref_keys = reference_topo.edges[0].astype(np.int64) * n_ref + reference_topo.edges[1]
+        foreign = ~np.isin(lo * n_ref + hi, ref_keys)
+        if foreign.any():
+            rows = np.flatnonzero(foreign)
+            raise InvalidMeshError(
+                f"mandatory pairs {_preview(rows)} are not edges of the reference mesh "
+                f"(pair {rows[0]}: {pairs[rows[0]].tolist()})"
+            )
     keys = lo * n + hi
     edge_keys = topo.edges[0].astype(np.int64) * n + topo.edges[1]
     unsplit = np.isin(keys, edge_keys)
@@ -409,7 +425,7 @@ def validate_refinement(
     if y is None:
         y = int(getattr(refined, "n_y_regions", 0))
     report = _report(topo, y)
-    ref_p = None
+    ref_p = ref_topo = None
     if reference is not None:
         ref_p, ref_t = _arrays(reference)
         ref_topo = quad_topology(ref_p, ref_t)
@@ -430,6 +446,6 @@ def validate_refinement(
             "or moved the boundary",
         )
     if mandatory_pairs is not None:
-        _check_mandatory(topo, mandatory_pairs, ref_p, subdivision)
+        _check_mandatory(topo, mandatory_pairs, ref_p, subdivision, ref_topo)
     logger.debug("validated refinement: %s", report)
     return report

@@ -394,3 +394,49 @@ def test_no_y_in_thin_quads_keeps_the_airfoils_corners():
         for name, sol in (("free", free), ("barred", barred))
     }
     assert angle["barred"] > 20 > 1 > angle["free"], angle
+
+
+def test_mandatory_pairs_in_the_wrong_layout_or_off_the_input_are_errors():
+    """(2, K) pairs were reshaped into other pairs and could pass; pairs that are
+    not edges of the input passed as well."""
+    mesh = grid(4, 4)
+    topo = quad_topology(mesh.p, mesh.t)
+    split = np.zeros(topo.n_edges, dtype=bool)
+    split[[0, 7]] = True
+    solution = solve(formulate(mesh, split))
+    refined = apply_refinement(mesh, solution)
+    validate_refinement(refined, reference=mesh, mandatory_pairs=mesh.facets[:, split].T)
+    wrong = mesh.facets[:, np.flatnonzero(~solution.split)[:4]]  # (2, 4): not split
+    with pytest.raises(InvalidMeshError, match=r"shape \(K, 2\), got \(2, 4\)"):
+        validate_refinement(refined, reference=mesh, mandatory_pairs=wrong)
+    with pytest.raises(InvalidMeshError, match="was not split"):
+        validate_refinement(refined, reference=mesh, mandatory_pairs=wrong.T)
+    with pytest.raises(InvalidMeshError, match="not edges of the reference mesh"):
+        validate_refinement(refined, reference=mesh, mandatory_pairs=[[0, 24]])
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ("zero_one", "looks like a 0/1 mask"),
+        ("pairs", r"must be 1-D edge indices .* got shape \(2, 2\)"),
+    ],
+)
+def test_s_as_integers_that_mean_something_else_is_an_error(value, message):
+    mesh = grid(4, 4)
+    n = mesh.facets.shape[1]
+    s = np.r_[1, np.zeros(n - 1, dtype=int)] if value == "zero_one" else mesh.facets[:, :2]
+    from fem_adapt.errors import InvalidProblemError
+
+    with pytest.raises(InvalidProblemError, match=message):
+        formulate(mesh, s)
+
+
+@pytest.mark.parametrize("no_y", [[-1], [1.5], np.ones(1, dtype=bool), [10**6]])
+def test_stable_no_y_is_checked_like_formulates(no_y):
+    from fem_adapt.errors import InvalidProblemError
+    from fem_adapt.stable import refine_stable
+
+    mesh = grid(4, 4)
+    with pytest.raises(InvalidProblemError, match="no_y"):
+        refine_stable(mesh, [0, 7], no_y=no_y)
