@@ -471,6 +471,17 @@ def _split_like(term: np.ndarray, parts: np.ndarray) -> np.ndarray:
     return share * term
 
 
+def _check_solution(solution) -> None:
+    """``solution.u`` has one value per DOF of ``solution.basis``."""
+    basis = getattr(solution, "basis", None)
+    n = getattr(basis, "N", None)
+    u = np.asarray(getattr(solution, "u", None))
+    if n is None or u.ndim != 1 or u.shape[0] != n:
+        raise InvalidProblemError(
+            f"solution.u has shape {u.shape}, expected ({n},): one value per DOF of solution.basis"
+        )
+
+
 def _degree(basis) -> int:
     return 1 if _scalar_name(basis.elem) == "Q1" else 2
 
@@ -492,6 +503,7 @@ def residual_estimator(solution) -> Indicators:
     -------
     Indicators
     """
+    _check_solution(solution)
     p = _degree(solution.basis)
     jumps = _jump_terms(solution, p)
     return _indicators(jumps + _split_like(_residual_terms(solution, p), jumps), "residual")
@@ -499,6 +511,7 @@ def residual_estimator(solution) -> Indicators:
 
 def kelly_estimator(solution) -> Indicators:
     """Kelly estimator: the flux jump (and Neumann residual) terms only."""
+    _check_solution(solution)
     return _indicators(_jump_terms(solution, _degree(solution.basis)), "kelly")
 
 
@@ -539,6 +552,7 @@ def zz_estimator(solution) -> Indicators:
     rescales both parts so that they sum to ``eta_K^2`` (on skewed cells the
     projections are not orthogonal).
     """
+    _check_solution(solution)
     problem = _problem(solution)
     basis, u = solution.basis, solution.u
     mesh = basis.mesh

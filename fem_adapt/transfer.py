@@ -274,6 +274,18 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
             f"refined.parent names cell {parent.max()}, the old basis's mesh has "
             f"{mesh_old.t.shape[1]} cells"
         )
+    # The templates keep the input vertices first and in place: an old basis on
+    # another mesh (even one of the same size) would transfer garbage silently.
+    n_old_v = mesh_old.p.shape[1]
+    p_new = mesh_new.p
+    scale = max(float(np.ptp(mesh_old.p, axis=1).max(initial=0.0)), 1.0)
+    if n_old_v > p_new.shape[1] or not np.allclose(
+        p_new[:, :n_old_v], mesh_old.p, rtol=0, atol=1e-12 * scale
+    ):
+        raise InvalidProblemError(
+            f"basis_old is not on the mesh that was refined: its {n_old_v} vertices are "
+            "not the refined mesh's first ones"
+        )
     elem = basis_old.elem
     if basis_new is not None:
         if type(basis_new.elem) is not type(elem) or _scalar(basis_new.elem)[0].__class__ is not (

@@ -13,7 +13,10 @@ from fem_adapt.estimate import (
     edge_flux,
     estimate,
     hessian,
+    kelly_estimator,
     reference_basis,
+    residual_estimator,
+    zz_estimator,
 )
 from fem_adapt.meshes import grid, jittered_grid
 from solvers.elasticity import Elasticity
@@ -210,3 +213,16 @@ def test_estimator_is_efficient_on_the_lshape(element, method, band):
     assert band[0] <= ratio.min() and ratio.max() <= band[1], ratio
     assert ratio.max() / ratio.min() < 1.6, ratio
     assert result.column("error")[-1] < 0.2 * result.column("error")[0]
+
+
+@pytest.mark.parametrize("estimator", [residual_estimator, kelly_estimator, zz_estimator])
+def test_estimators_refuse_a_field_of_the_wrong_length(estimator):
+    """Kelly had returned plausible indicators for a u one entry too long."""
+    import dataclasses
+
+    problem = Poisson(element="Q1")
+    solution = problem.solve(grid(4, 4))
+    for u in (np.append(solution.u, 0.0), solution.u[:-1], np.zeros((2, solution.basis.N))):
+        bad = dataclasses.replace(solution, u=u)
+        with pytest.raises(InvalidProblemError, match=r"solution.u has shape .* expected \(25,\)"):
+            estimator(bad)

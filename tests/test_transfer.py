@@ -256,3 +256,14 @@ def test_stable_refinement_transfer_uses_the_region_faces(monkeypatch):
     assert np.abs(transfer_plan(r, old_b, new_b).apply(u) - expected).max() > 1e-2
     with pytest.raises(InvalidProblemError, match="candidates"):
         transfer_plan(r, old_b, new_b, candidates=candidates[:-1])
+
+
+def test_transfer_refuses_an_old_basis_on_another_mesh():
+    """A basis on a mesh of the same size but other vertices transferred garbage."""
+    mesh = grid(4, 4)
+    refined = apply_refinement(mesh, solve(formulate(mesh, [0, 7])))
+    other = jittered_grid(4, 4, seed=1)
+    assert other.t.shape == mesh.t.shape
+    with pytest.raises(InvalidProblemError, match="basis_old is not on the mesh that was refined"):
+        transfer_plan(refined, CellBasis(other, ElementQuad1()))
+    transfer_plan(refined, CellBasis(mesh, ElementQuad1()))  # the right one is fine
