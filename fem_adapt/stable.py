@@ -1751,6 +1751,20 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     topo = prob.topology
     p, t = topo.p, topo.t
     m, n = topo.n_faces, topo.n_vertices
+    mesh_p, mesh_t = getattr(mesh, "p", None), getattr(mesh, "t", None)
+    if (
+        mesh_p is None
+        or np.shape(mesh_t) != t.shape
+        or np.shape(mesh_p) != p.shape
+        or not np.array_equal(mesh_t, t)
+        or not np.array_equal(mesh_p, p)
+    ):
+        # The templates build on the problem's own arrays; another mesh would be
+        # ignored without a word.
+        raise InvalidProblemError(
+            "the solution was formulated on another mesh: mesh's points and cells must "
+            f"be the problem's ({p.shape[1]} points, {m} cells)"
+        )
     regions = prob.regions
     opened = np.flatnonzero(solution.opened)
     # The grid needs parametric corners; the ordinary templates keep their fast

@@ -238,10 +238,10 @@ def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTo
     InvalidMeshError
         For invalid arrays, or an edge shared by more than two cells.
     """
+    if check:  # on the arrays as given: a cast first would truncate float cell indices
+        check_quad_mesh(p, t)
     p = np.ascontiguousarray(p, dtype=np.float64)
     t = np.ascontiguousarray(t, dtype=np.int64)
-    if check:
-        check_quad_mesh(p, t)
     n, m = p.shape[1], t.shape[1]
     a = t
     b = np.roll(t, -1, axis=0)

@@ -130,9 +130,15 @@ def aspect_ratios(p: np.ndarray, t: np.ndarray) -> np.ndarray:
     (0.006 degrees in the boundary layer of the bundled airfoil C-grid), so
     ``no_y=aspect_ratios(p, t) > A`` keeps them out of thin quads.
     """
-    p = np.asarray(p, dtype=np.float64)
-    t = np.asarray(t, dtype=np.int64)
-    x = p[:, t]  # (2, 4, M)
+    p = np.asarray(p)
+    t = np.asarray(t)
+    if p.ndim != 2 or p.shape[0] != 2 or t.ndim != 2 or t.shape[0] != 4:
+        raise InvalidMeshError(f"expected p (2, N) and t (4, M), got {p.shape} and {t.shape}")
+    if not np.issubdtype(t.dtype, np.integer):
+        raise InvalidMeshError(f"cell indices must be integers, got dtype {t.dtype}")
+    if t.size and (t.min() < 0 or t.max() >= p.shape[1]):
+        raise InvalidMeshError(f"cells reference points outside 0..{p.shape[1] - 1}")
+    x = p.astype(np.float64)[:, t]  # (2, 4, M)
     side = np.linalg.norm(np.roll(x, -1, axis=1) - x, axis=0)  # side k from corner k
     a = side[0] + side[2]
     b = side[1] + side[3]

@@ -730,3 +730,19 @@ def test_facet_ids_equal_the_topology_edge_ids(n, seed, k):
     assert np.array_equal(facet_ids(out.mesh.t, t2.n_vertices, outer, pairs), ask)
     with pytest.raises(AssertionError, match="not the boundary"):
         facet_ids(out.mesh.t, t2.n_vertices, outer[1:], pairs)
+
+
+def test_apply_stable_refuses_a_mesh_other_than_the_problems():
+    """It had returned the problem's mesh refined, whatever mesh it was given."""
+    from fem_adapt.errors import InvalidProblemError
+    from fem_adapt.formulation import as_topology
+
+    mesh = grid(4, 4)
+    other = jittered_grid(4, 4, seed=2)  # same cells, other points
+    sol = solve_stable_tjoin(formulate_stable(quad_topology(mesh.p, mesh.t), [0, 7]))
+    assert apply_stable(mesh, sol).mesh.t.shape[1] > 16
+    for wrong in (other, None):
+        with pytest.raises(InvalidProblemError, match="formulated on another mesh"):
+            apply_stable(wrong, sol)
+    with pytest.raises(InvalidProblemError, match="formulated on another mesh"):
+        refine_stable(mesh, [0, 7], topology=as_topology(other))

@@ -440,3 +440,18 @@ def test_stable_no_y_is_checked_like_formulates(no_y):
     mesh = grid(4, 4)
     with pytest.raises(InvalidProblemError, match="no_y"):
         refine_stable(mesh, [0, 7], no_y=no_y)
+
+
+def test_float_cell_indices_are_refused_not_truncated():
+    from fem_adapt.validate import aspect_ratios
+
+    mesh = grid(3, 3)
+    t = mesh.t.astype(float) + 0.3
+    with pytest.raises(InvalidMeshError, match="cell indices must be integers"):
+        quad_topology(mesh.p, t)
+    with pytest.raises(InvalidMeshError, match="cell indices must be integers"):
+        formulate((mesh.p, t), [0])
+    with pytest.raises(InvalidMeshError, match="cell indices must be integers"):
+        aspect_ratios(mesh.p, t)
+    with pytest.raises(InvalidMeshError, match=r"expected p \(2, N\) and t \(4, M\)"):
+        aspect_ratios(mesh.p, mesh.t.T)
