@@ -442,10 +442,15 @@ def adapt(
     AdaptError
         Naming the round and stage that failed; completed rounds stay on disk.
     """
-    if rounds < 1:
-        raise InvalidProblemError(f"rounds must be >= 1, got {rounds}")
-    if not float(ratio) >= 1:  # before any output: mark would fail only in round 0
-        raise InvalidProblemError(f"ratio must be >= 1, got {ratio}")
+    _check_loop_arguments(
+        rounds=rounds,
+        ratio=ratio,
+        theta=theta,
+        c=c,
+        tol=tol,
+        max_dofs=max_dofs,
+        max_elements=max_elements,
+    )
     if mesh_format not in MESH_FORMATS:
         raise InvalidProblemError(f"mesh_format must be one of {MESH_FORMATS}, got {mesh_format!r}")
     if mesh_format == "xdmf" and write_meshes and out is not None:
@@ -746,6 +751,33 @@ def _stop_after_refinement(solution, refined, max_elements, max_dofs) -> str | N
     if max_dofs is not None and _n_dofs(solution.basis.elem, new) > max_dofs:
         return "max_dofs"
     return None
+
+
+def _check_loop_arguments(*, rounds, ratio, theta, c, tol, max_dofs, max_elements) -> None:
+    """All of adapt's numbers checked before anything is solved or written (the
+    stages would otherwise fail only in round 0, or never: a budget of 0)."""
+
+    def number(name, value, ok, expected):
+        try:
+            good = ok(float(value))
+        except (TypeError, ValueError):
+            good = False
+        if not good:
+            raise InvalidProblemError(f"{name} must be {expected}, got {value!r}")
+
+    if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 1:
+        raise InvalidProblemError(f"rounds must be an integer >= 1, got {rounds!r}")
+    number("ratio", ratio, lambda v: v >= 1, "a number >= 1")
+    number("theta", theta, lambda v: 0 < v <= 1, "in (0, 1]")
+    if np.ndim(c) == 0:
+        number("c", c, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
+    if tol is not None:
+        number("tol", tol, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
+    for name, value in (("max_dofs", max_dofs), ("max_elements", max_elements)):
+        if value is not None and (
+            isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1
+        ):
+            raise InvalidProblemError(f"{name} must be an integer >= 1, got {value!r}")
 
 
 def _check_resumed_budget(state: _State, problem, max_elements, max_dofs) -> None:

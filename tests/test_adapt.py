@@ -532,7 +532,24 @@ def test_cli_run_without_a_budget_stops_at_the_default_one(tmp_path, capsys, mon
     assert "stopping before" not in capsys.readouterr().err
 
 
-def test_adapt_checks_ratio_before_writing_anything(case, tmp_path):
-    with pytest.raises(InvalidProblemError, match="ratio must be >= 1, got 0.5"):
-        adapt(case.problem, case.mesh, rounds=2, out=tmp_path / "o", ratio=0.5)
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"ratio": 0.5}, "ratio must be a number >= 1, got 0.5"),
+        ({"max_dofs": 0}, "max_dofs must be an integer >= 1, got 0"),
+        ({"max_dofs": -5}, "max_dofs must be an integer >= 1"),
+        ({"max_elements": 0}, "max_elements must be an integer >= 1"),
+        ({"tol": -1.0}, "tol must be a finite number > 0"),
+        ({"tol": float("nan")}, "tol must be a finite number > 0"),
+        ({"theta": 0.0}, r"theta must be in \(0, 1\]"),
+        ({"theta": 1.5}, r"theta must be in \(0, 1\]"),
+        ({"c": -1.0}, "c must be a finite number >= 0"),
+        ({"rounds": 1.5}, "rounds must be an integer >= 1"),
+    ],
+)
+def test_adapt_checks_its_numbers_before_solving_or_writing(case, tmp_path, kwargs, message):
+    """A budget of 0 had solved round 0 anyway; theta and c failed only after it."""
+    kwargs = {"rounds": 2, **kwargs}
+    with pytest.raises(InvalidProblemError, match=message):
+        adapt(case.problem, case.mesh, out=tmp_path / "o", **kwargs)
     assert not (tmp_path / "o").exists()
