@@ -40,6 +40,10 @@ def solve(
     backend : str
         Matching library for ``tjoin``.
     """
+    if not isinstance(problem, RefinementProblem):
+        raise InvalidProblemError(
+            f"solve expects a RefinementProblem (from formulate), got {type(problem).__name__}"
+        )
     if method not in METHODS:
         raise InvalidProblemError(f"method must be one of {METHODS}, got {method!r}")
     if method == "auto":

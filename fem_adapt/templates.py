@@ -532,7 +532,17 @@ class _Origins:
 
 
 def _check_inputs(mesh, solution, history):
-    topo = solution.problem.topology
+    problem = getattr(solution, "problem", None)
+    if not hasattr(solution, "split") or not hasattr(problem, "topology"):
+        raise InvalidProblemError(
+            f"apply_refinement expects a solution (from solve), got {type(solution).__name__}"
+        )
+    if not (hasattr(mesh, "p") and hasattr(mesh, "t")):
+        raise InvalidProblemError(
+            f"apply_refinement expects a mesh with p and t (skfem MeshQuad1), got "
+            f"{type(mesh).__name__}"
+        )
+    topo = problem.topology
     p = np.asarray(mesh.p, dtype=np.float64)
     t = np.asarray(mesh.t)
     if p.shape != topo.p.shape or t.shape != topo.t.shape or not np.array_equal(t, topo.t):

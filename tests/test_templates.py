@@ -665,3 +665,18 @@ def test_omitted_cells_leave_their_points_and_only_their_children_out():
     named = MeshQuad1(mesh.p, mesh.t, _boundaries={"b": np.array([0, 1])})
     with pytest.raises(InvalidProblemError, match="named boundaries"):
         apply_refinement(named, solution, omit=omit)
+
+
+def test_solve_and_apply_name_the_wrong_object():
+    from fem_adapt import InvalidProblemError, apply_refinement, formulate, solve
+    from fem_adapt.meshes import grid
+
+    mesh = grid(3, 3)
+    problem = formulate(mesh, [0])
+    for wrong in (None, mesh):
+        with pytest.raises(InvalidProblemError, match="solve expects a RefinementProblem"):
+            solve(wrong)
+    with pytest.raises(InvalidProblemError, match="expects a solution .*got RefinementProblem"):
+        apply_refinement(mesh, problem)
+    with pytest.raises(InvalidProblemError, match="expects a mesh with p and t"):
+        apply_refinement(None, solve(problem))
