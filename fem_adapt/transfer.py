@@ -276,12 +276,10 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
         )
     # The templates keep the input vertices first and in place: an old basis on
     # another mesh (even one of the same size) would transfer garbage silently.
+    # (The refined mesh's first vertices are copies, so equality is exact.)
     n_old_v = mesh_old.p.shape[1]
     p_new = mesh_new.p
-    scale = max(float(np.ptp(mesh_old.p, axis=1).max(initial=0.0)), 1.0)
-    if n_old_v > p_new.shape[1] or not np.allclose(
-        p_new[:, :n_old_v], mesh_old.p, rtol=0, atol=1e-12 * scale
-    ):
+    if n_old_v > p_new.shape[1] or not np.array_equal(p_new[:, :n_old_v], mesh_old.p):
         raise InvalidProblemError(
             f"basis_old is not on the mesh that was refined: its {n_old_v} vertices are "
             "not the refined mesh's first ones"
