@@ -974,8 +974,11 @@ def _option_differences(saved: str, wanted: str) -> str:
         a, b = json.loads(saved), json.loads(wanted)
     except ValueError:
         return f"saved {saved}, this run {wanted}"
-    flat_a = {**a.get("options", {}), **{k: v for k, v in a.items() if k != "options"}}
-    flat_b = {**b.get("options", {}), **{k: v for k, v in b.items() if k != "options"}}
+
+    def flat(doc: dict) -> dict:
+        return {**doc.get("options", {}), **{k: v for k, v in doc.items() if k != "options"}}
+
+    flat_a, flat_b = flat(a), flat(b)
     keys = sorted(set(flat_a) | set(flat_b))
     return "; ".join(
         f"{k}: saved {flat_a.get(k)!r}, this run {flat_b.get(k)!r}"

@@ -348,15 +348,6 @@ def _add_run(sub, common) -> None:
 # ---------------------------------------------------------------------------
 
 
-def _edge_lookup(topo: QuadTopology, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    n = topo.n_vertices
-    lo, hi = pairs.min(axis=1), pairs.max(axis=1)
-    keys = lo * n + hi
-    all_keys = topo.edges[0].astype(np.int64) * n + topo.edges[1]
-    idx = np.minimum(np.searchsorted(all_keys, keys), len(all_keys) - 1)
-    return idx, all_keys[idx] != keys
-
-
 _SEPARATORS = re.compile(r"[\s,]+")
 
 
@@ -394,7 +385,8 @@ def _edges_from_file(path: str, topo: QuadTopology) -> np.ndarray:
             f"mesh has vertices 0..{n - 1} ({int(out.sum())} such lines)"
         )
     same = pairs[:, 0] == pairs[:, 1]
-    idx, missing = _edge_lookup(topo, pairs)
+    idx = topo.find_edges(pairs)
+    missing = idx < 0
     bad = missing | same
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
@@ -522,15 +514,17 @@ def _print_stats(stats: dict, output: str) -> None:
 THIN_ANGLE_DEG = 5.0
 
 
-def _warn_thin(before, after, k: int) -> None:
+def _warn_thin(before, after, worst_out: float, k: int) -> None:
     """Warn when the refinement made corners far sharper than the input had
-    (y-configurations put into thin quads)."""
+    (y-configurations put into thin quads); ``worst_out`` is ``after``'s
+    smallest angle, which the validation report has measured already."""
+    if not worst_out < THIN_ANGLE_DEG:
+        return
     from .validate import _corner_angles
 
-    angles_in = np.degrees(_corner_angles(before.p, before.t).min(axis=0))
-    angles_out = np.degrees(_corner_angles(after.p, after.t).min(axis=0))
-    worst_in, worst_out = float(angles_in.min()), float(angles_out.min())
-    if worst_out < THIN_ANGLE_DEG and worst_out < 0.5 * worst_in:
+    worst_in = float(np.degrees(_corner_angles(before.p, before.t).min()))
+    if worst_out < 0.5 * worst_in:
+        angles_out = np.degrees(_corner_angles(after.p, after.t).min(axis=0))
         logger.warning(
             "round %d: the refined mesh has corner angles down to %.3g deg (%d cells under "
             "%g deg; the input's smallest is %.3g deg): y-configurations in thin quads; "
@@ -628,7 +622,6 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                 refined = apply_refinement(mesh, solution, history=history)
                 next_regions = None
             logger.info("round %d solved: %s", k, solution.summary())
-            _warn_thin(mesh, refined.mesh, k)
             report = validate_refinement(
                 refined,
                 reference=mesh,
@@ -636,6 +629,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                 y=solution.n_y,
                 subdivision=3 if args.three else 2,
             )
+            _warn_thin(mesh, refined.mesh, report.min_angle_deg, k)
             stats = {
                 "faces": report.faces,
                 "vertices": report.vertices,

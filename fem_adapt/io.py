@@ -274,17 +274,6 @@ def _add_aliases(
     return out
 
 
-def _edge_lookup(topo: QuadTopology, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Edge id of each vertex pair and a mask of pairs that are not edges."""
-    n = topo.n_vertices
-    a = np.minimum(pairs[:, 0], pairs[:, 1])
-    b = np.maximum(pairs[:, 0], pairs[:, 1])
-    keys = a * n + b
-    all_keys = topo.edges[0].astype(np.int64) * n + topo.edges[1]
-    idx = np.minimum(np.searchsorted(all_keys, keys), len(all_keys) - 1)
-    return idx, all_keys[idx] != keys
-
-
 # ---------------------------------------------------------------------------
 # reading
 # ---------------------------------------------------------------------------
@@ -446,7 +435,8 @@ def _read_boundaries(
         raise MeshReadError(
             f"{path}: line cell {cells[r]} references points {pairs[r].tolist()} outside 0..{n - 1}"
         )
-    edge, missing = _edge_lookup(topo, pairs)
+    edge = topo.find_edges(pairs)
+    missing = edge < 0
     if missing.any():
         rows = np.flatnonzero(missing)
         r = int(rows[0])

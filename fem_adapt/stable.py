@@ -1710,17 +1710,6 @@ def _plain_solution(topo: QuadTopology, split: np.ndarray):
     )
 
 
-def _lookup(topo: QuadTopology, pairs: np.ndarray) -> np.ndarray:
-    """Edge ids of vertex pairs, -1 for pairs that are not edges."""
-    n = topo.n_vertices
-    a = np.minimum(pairs[:, 0], pairs[:, 1]).astype(np.int64)
-    b = np.maximum(pairs[:, 0], pairs[:, 1]).astype(np.int64)
-    keys = a * n + b
-    all_keys = topo.edges[0].astype(np.int64) * n + topo.edges[1]
-    idx = np.minimum(np.searchsorted(all_keys, keys), len(all_keys) - 1)
-    return np.where(all_keys[idx] == keys, idx, -1)
-
-
 def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefinedMesh:
     """Refine with a stable solution: open regions become their parent's 2 x 2 grid.
 
@@ -1751,13 +1740,8 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     topo = prob.topology
     p, t = topo.p, topo.t
     m, n = topo.n_faces, topo.n_vertices
-    mesh_p, mesh_t = getattr(mesh, "p", None), getattr(mesh, "t", None)
-    if (
-        mesh_p is None
-        or np.shape(mesh_t) != t.shape
-        or np.shape(mesh_p) != p.shape
-        or not np.array_equal(mesh_t, t)
-        or not np.array_equal(mesh_p, p)
+    if not (
+        np.array_equal(getattr(mesh, "t", None), t) and np.array_equal(getattr(mesh, "p", None), p)
     ):
         # The templates build on the problem's own arrays; another mesh would be
         # ignored without a word.
@@ -1818,7 +1802,7 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
         # opened region, has its midpoint already.
         n_g = p_g.shape[1]
         g_split = np.flatnonzero(split_g)
-        g_cur = _lookup(topo, topo_g.edges[:, g_split].T)
+        g_cur = topo.find_edges(topo_g.edges[:, g_split].T)
         dup_target = np.where(g_cur >= 0, mid[np.maximum(g_cur, 0)], -1)
         n2 = out2.mesh.p.shape[1]
         remap = np.arange(n2, dtype=np.int64)

@@ -850,8 +850,7 @@ class TJoinSession:
         # The cheapest member of each chosen group (the first of equals).
         if chosen.size:
             members, offsets = _segments(self._bounds, chosen)
-            sizes = np.diff(np.r_[offsets, members.size])
-            is_min = self._iw[members] == np.repeat(group_w[chosen], sizes)
+            is_min = self._iw[members] == group_w[self._group_of[members]]
             first_min = np.minimum.reduceat(np.where(is_min, members, self._member.size), offsets)
             used[self._member[first_min]] = True
         return used ^ neg

@@ -176,6 +176,20 @@ class QuadTopology:
         other = np.where(self.edge_faces[0, e] == f, self.edge_faces[1, e], self.edge_faces[0, e])
         return other if local is None else other[local]
 
+    def find_edges(self, pairs: np.ndarray) -> np.ndarray:
+        """Edge index of each vertex pair, -1 where the pair is not an edge, shape (K,).
+
+        Parameters
+        ----------
+        pairs : (K, 2) int array of vertex indices 0..N-1, in either order.
+        """
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        n = self.n_vertices
+        keys = np.minimum(pairs[:, 0], pairs[:, 1]) * n + np.maximum(pairs[:, 0], pairs[:, 1])
+        all_keys = self.edges[0].astype(np.int64) * n + self.edges[1]  # sorted
+        idx = np.minimum(np.searchsorted(all_keys, keys), len(all_keys) - 1)
+        return np.where(all_keys[idx] == keys, idx, -1)
+
     def edge_ids(self, pairs: np.ndarray) -> np.ndarray:
         """Edge index of each vertex pair, shape (K,).
 
@@ -197,13 +211,8 @@ class QuadTopology:
                 f"edge lines {_preview(rows + 1)} name vertices outside 0..{n - 1} "
                 f"(line {rows[0] + 1}: {pairs[rows[0]].tolist()})"
             )
-        a = np.minimum(pairs[:, 0], pairs[:, 1])
-        b = np.maximum(pairs[:, 0], pairs[:, 1])
-        keys = a * n + b
-        all_keys = self.edges[0].astype(np.int64) * n + self.edges[1]
-        idx = np.searchsorted(all_keys, keys)
-        idx = np.minimum(idx, len(all_keys) - 1)
-        missing = all_keys[idx] != keys
+        idx = self.find_edges(pairs)
+        missing = idx < 0
         if missing.any():
             rows = np.flatnonzero(missing)
             raise InvalidMeshError(

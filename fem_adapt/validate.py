@@ -319,20 +319,15 @@ def _check_mandatory(
             f"mandatory pairs {_preview(rows)} name vertices outside 0..{limit - 1} "
             f"(pair {rows[0]}: {pairs[rows[0]].tolist()})"
         )
-    lo, hi = pairs.min(axis=1), pairs.max(axis=1)
     if reference_topo is not None:
-        n_ref = reference_topo.n_vertices
-        ref_keys = reference_topo.edges[0].astype(np.int64) * n_ref + reference_topo.edges[1]
-        foreign = ~np.isin(lo * n_ref + hi, ref_keys)
+        foreign = reference_topo.find_edges(pairs) < 0
         if foreign.any():
             rows = np.flatnonzero(foreign)
             raise InvalidMeshError(
                 f"mandatory pairs {_preview(rows)} are not edges of the reference mesh "
                 f"(pair {rows[0]}: {pairs[rows[0]].tolist()})"
             )
-    keys = lo * n + hi
-    edge_keys = topo.edges[0].astype(np.int64) * n + topo.edges[1]
-    unsplit = np.isin(keys, edge_keys)
+    unsplit = topo.find_edges(pairs) >= 0
     if unsplit.any():
         rows = np.flatnonzero(unsplit)
         a, b = pairs[rows[0]]
