@@ -14,6 +14,7 @@ from .errors import (
     InvalidMeshError,
     InvalidProblemError,
     MeshReadError,
+    MissingRegionsWarning,
     SolverError,
 )
 from .formulation import RefinementProblem, evaluate, formulate, region_costs
@@ -33,6 +34,7 @@ __all__ = [
     "InvalidProblemError",
     "MeshReadError",
     "SolverError",
+    "MissingRegionsWarning",
     "RefinementProblem",
     "RefinementSolution",
     "QuadTopology",

@@ -17,6 +17,7 @@ __all__ = [
     "InfeasibleRefinementError",
     "MeshReadError",
     "SolverError",
+    "MissingRegionsWarning",
 ]
 
 
@@ -67,3 +68,11 @@ class InfeasibleRefinementError(FemAdaptError):
         if self.edges.size:
             details.append(f"edges {_preview(self.edges)}")
         super().__init__(message + (" (" + "; ".join(details) + ")" if details else ""))
+
+
+class MissingRegionsWarning(UserWarning):
+    """A stable round got a history with y-configuration faces but no y-regions.
+
+    Those faces are then refined like any others, so the angles they already
+    lost may shrink further (the stable rules only guard regions they know of).
+    """

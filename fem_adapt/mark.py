@@ -159,6 +159,11 @@ def element_edges(
     direction : (M,) int8 array
         -1 unmarked, 0 or 1 one direction, 2 both.
     """
+    if not hasattr(mesh, "t2f"):
+        raise InvalidProblemError(
+            "element_edges expects a skfem MeshQuad1 (it reads mesh.t2f), got "
+            f"{type(mesh).__name__}"
+        )
     t2f = mesh.t2f
     m = t2f.shape[1]
     elements = np.asarray(elements, dtype=bool)

@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+import warnings
 import weakref
 from dataclasses import dataclass, field
 from math import lcm
@@ -41,7 +42,13 @@ from math import lcm
 import numpy as np
 from scipy.optimize import Bounds, milp
 
-from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError, _preview
+from .errors import (
+    InfeasibleRefinementError,
+    InvalidProblemError,
+    MissingRegionsWarning,
+    SolverError,
+    _preview,
+)
 from .formulation import RefinementProblem, _index_mask, formulate, indicators
 from .milp import RowBuilder
 from .solution import relative_gap, solution_summary
@@ -272,6 +279,84 @@ class StableProblem:
         return self.regions.n_regions
 
 
+def _check_state(topo: QuadTopology, history, regions: YRegions) -> None:
+    """Check that ``history`` and ``regions`` describe the mesh of ``topo``.
+
+    A history or regions of another mesh would give a wrong stable problem (or a
+    numpy error far from the cause); regions without a history would read the
+    region faces as original unit squares.
+    """
+    m = topo.n_faces
+    if history is not None:
+        n = getattr(history, "n_faces", None)
+        if n is None:
+            raise InvalidProblemError(
+                f"history must be a MeshHistory, got {type(history).__name__}"
+            )
+        if n != m:
+            raise InvalidProblemError(
+                f"history describes {n} faces, the mesh has {m}: it belongs to another mesh"
+            )
+    if not isinstance(regions, YRegions):
+        raise InvalidProblemError(f"regions must be YRegions, got {type(regions).__name__}")
+    r = regions.n_regions
+    if r == 0:
+        if history is not None:
+            # Two of the three children of a y-configuration are the only faces
+            # whose parametric sides are not axis-parallel (the other templates
+            # cut their parents along parameter lines); outside a region nothing
+            # keeps them from being split again, which the stable rules are for.
+            side = np.roll(history.param, -1, axis=1) - history.param  # (2, 4, M)
+            length = np.abs(side).max(axis=0)
+            slanted = np.abs(side).min(axis=0) > 1e-9 * length
+            loose = int(np.count_nonzero(slanted.any(axis=0)))
+            if loose:
+                warnings.warn(
+                    f"{loose} faces are children of earlier y-configurations (slanted "
+                    "parametric sides) but no y-regions were given: they may be split "
+                    "directly, as the simple formulation does; pass the regions of the round "
+                    "that made them (refine_stable's .regions, load_state, or "
+                    "regions_from_labels)",
+                    MissingRegionsWarning,
+                    stacklevel=3,
+                )
+        return
+    if history is None:
+        raise InvalidProblemError(
+            f"{r} y-regions were given without the mesh's history: the regions' parametric "
+            "corners are needed (pass history= with regions=)"
+        )
+    faces = np.asarray(regions.faces)
+    verts = np.asarray(regions.vertices)
+    if faces.shape != (r, 3) or verts.shape != (r, 7):
+        raise InvalidProblemError(
+            f"regions.faces must be ({r}, 3) and regions.vertices ({r}, 7), "
+            f"got {faces.shape} and {verts.shape}"
+        )
+    if faces.min() < 0 or faces.max() >= m:
+        bad = np.flatnonzero(((faces < 0) | (faces >= m)).any(axis=1))
+        raise InvalidProblemError(
+            f"y-region {int(bad[0])} names faces {faces[bad[0]].tolist()}, outside "
+            f"0..{m - 1}: the regions belong to another mesh"
+        )
+    count = np.bincount(faces.ravel(), minlength=m)
+    if np.any(count > 1):
+        raise InvalidProblemError(
+            f"faces {_preview(np.flatnonzero(count > 1))} lie in more than one y-region"
+        )
+    try:
+        expected, _ = _roles(topo.t, faces)
+    except InvalidProblemError as err:
+        raise InvalidProblemError(f"{err}: the regions do not match this mesh") from None
+    wrong = np.flatnonzero((expected != verts).any(axis=1))
+    if wrong.size:
+        k = int(wrong[0])
+        raise InvalidProblemError(
+            f"y-region {k} (faces {faces[k].tolist()}) has vertices {verts[k].tolist()}, "
+            f"the mesh gives {expected[k].tolist()}: the regions belong to another mesh"
+        )
+
+
 def _grid_param(param: np.ndarray, regions: YRegions, t: np.ndarray) -> np.ndarray:
     """Parametric corners of the grid cells, (2, 4, 4 R) in order (region, G0..G3)."""
     r = regions.n_regions
@@ -326,8 +411,7 @@ def formulate_stable(
     topo = as_topology(mesh)
     m = topo.n_faces
     regions = regions if regions is not None else YRegions.empty()
-    if regions.n_regions and (regions.faces.max() >= m or regions.faces.min() < 0):
-        raise InvalidProblemError(f"region faces out of range 0..{m - 1}")
+    _check_state(topo, history, regions)
     c_arr = np.asarray(c, dtype=np.float64)
     if c_arr.ndim == 2:
         raise InvalidProblemError("the stable formulation takes constant or per-face costs")
@@ -1710,6 +1794,13 @@ def _plain_solution(topo: QuadTopology, split: np.ndarray):
     )
 
 
+def _require_mesh(mesh, caller: str) -> None:
+    if not (hasattr(mesh, "p") and hasattr(mesh, "t")):
+        raise InvalidProblemError(
+            f"{caller} expects a mesh with p and t (skfem MeshQuad1), got {type(mesh).__name__}"
+        )
+
+
 def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefinedMesh:
     """Refine with a stable solution: open regions become their parent's 2 x 2 grid.
 
@@ -1740,6 +1831,7 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     topo = prob.topology
     p, t = topo.p, topo.t
     m, n = topo.n_faces, topo.n_vertices
+    _require_mesh(mesh, "apply_stable")
     if not (
         np.array_equal(getattr(mesh, "t", None), t) and np.array_equal(getattr(mesh, "p", None), p)
     ):
@@ -1931,6 +2023,7 @@ def refine_stable(
     """
     from .formulation import as_topology
 
+    _require_mesh(mesh, "refine_stable")  # before the solve, which apply_stable would waste
     topo = topology if topology is not None else as_topology(mesh)
     problem = formulate_stable(
         topo, split, c=c, forbid=forbid, no_y=no_y, history=history, regions=regions

@@ -124,6 +124,9 @@ def test_mark_combines_both_steps(mesh):
         mark(mesh, Indicators(eta=eta[:-1], directional=np.ones((2, m - 1))))
     with pytest.raises(InvalidProblemError, match="directional"):
         element_edges(mesh, marking.elements, np.ones((2, m + 1)))
+    # (p, t) arrays: an AttributeError on t2f before.
+    with pytest.raises(InvalidProblemError, match="expects a skfem MeshQuad1.*got tuple"):
+        element_edges((mesh.p, mesh.t), marking.elements, anisotropic=False)
 
 
 def test_threshold_on_edge_flux():

@@ -741,8 +741,74 @@ def test_apply_stable_refuses_a_mesh_other_than_the_problems():
     other = jittered_grid(4, 4, seed=2)  # same cells, other points
     sol = solve_stable_tjoin(formulate_stable(quad_topology(mesh.p, mesh.t), [0, 7]))
     assert apply_stable(mesh, sol).mesh.t.shape[1] > 16
-    for wrong in (other, None):
-        with pytest.raises(InvalidProblemError, match="formulated on another mesh"):
+    with pytest.raises(InvalidProblemError, match="formulated on another mesh"):
+        apply_stable(other, sol)
+    for wrong in (None, (mesh.p, mesh.t)):
+        with pytest.raises(InvalidProblemError, match="expects a mesh with p and t"):
             apply_stable(wrong, sol)
+        with pytest.raises(InvalidProblemError, match="refine_stable expects a mesh"):
+            refine_stable(wrong, [0, 7])
     with pytest.raises(InvalidProblemError, match="formulated on another mesh"):
         refine_stable(mesh, [0, 7], topology=as_topology(other))
+
+
+def _two_rounds():
+    """A refined mesh with y-regions, its S for the next round, and another round's state."""
+    mesh = grid(8, 8)
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    out = refine_stable(mesh, np.flatnonzero(np.hypot(*(mid - 0.5)) < 0.2), c=1.0)
+    assert out.regions.n_regions > 0
+    mid2 = out.mesh.p[:, out.mesh.facets].mean(axis=1)
+    split = np.flatnonzero(np.hypot(*(mid2 - 0.45)) < 0.15)
+    other = refine_stable(grid(9, 9), np.arange(5), c=1.0)
+    assert other.regions.n_regions > 0
+    return out, split, other
+
+
+def test_formulate_stable_refuses_a_history_or_regions_of_another_mesh():
+    """Each had given a numpy error, a misleading 'infeasible' or a message about
+    vertices far from the cause."""
+    from fem_adapt.errors import InvalidProblemError
+    from fem_adapt.stable import YRegions
+
+    out, split, other = _two_rounds()
+    m = out.mesh.t.shape[1]
+    ok = formulate_stable(out.mesh, split, history=out.history, regions=out.regions)
+    assert ok.n_regions == out.regions.n_regions
+    cases = [
+        (dict(history=None, regions=out.regions), "without the mesh's history"),
+        (dict(history=other.history, regions=out.regions), f"faces, the mesh has {m}"),
+        (dict(history=out.history, regions=other.regions), "do not match this mesh|another mesh"),
+        (dict(history=out.history, regions="regions"), "must be YRegions"),
+        (dict(history=out.mesh, regions=out.regions), "must be a MeshHistory"),
+    ]
+    faces, verts = out.regions.faces, out.regions.vertices
+    twice = YRegions(np.vstack([faces, faces[:1]]), np.vstack([verts, verts[:1]]))
+    cases.append((dict(history=out.history, regions=twice), "more than one y-region"))
+    # The right faces with the vertex roles of another region: a wrong problem before.
+    swapped = YRegions(faces, verts[np.roll(np.arange(len(verts)), 1)])
+    cases.append((dict(history=out.history, regions=swapped), "has vertices"))
+    outside = YRegions(faces + m, verts)
+    cases.append((dict(history=out.history, regions=outside), "outside 0.."))
+    for kwargs, message in cases:
+        with pytest.raises(InvalidProblemError, match=message):
+            formulate_stable(out.mesh, split, **kwargs)
+
+
+def test_a_history_with_y_children_but_no_regions_warns():
+    """Without its regions a stable round splits earlier y-children directly."""
+    import warnings
+
+    from fem_adapt import MissingRegionsWarning
+
+    out, split, _ = _two_rounds()
+    with pytest.warns(MissingRegionsWarning, match=r"\d+ faces are children"):
+        formulate_stable(out.mesh, split, history=out.history)
+    # With the regions, or on a history of axis-parallel children only (1-to-2 and
+    # 1-to-4 splits, no y), nothing to say.
+    plain = apply_refinement(grid(6, 6), solve(formulate(grid(6, 6), [0, 1, 2, 3], c=100.0)))
+    assert np.all(plain.y_region < 0) and plain.mesh.t.shape[1] > 36
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MissingRegionsWarning)
+        formulate_stable(out.mesh, split, history=out.history, regions=out.regions)
+        formulate_stable(plain.mesh, [0, 1], history=plain.history)
