@@ -433,7 +433,10 @@ def test_cli_run(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["run", "nosuchcase", "--out", "X"], "unknown case 'nosuchcase'; available cases: lshape"),
+        (
+            ["run", "nosuchcase", "--out", "X"],
+            "unknown case 'nosuchcase'; available cases: bracket, lshape",
+        ),
         (["run", "lshape", "--out", "X", "--element", "Q3"], "invalid choice"),
         (["run", "lshape", "--out", "X", "--theta", "2"], "(0, 1]"),
         (["run", "lshape"], "--out"),
