@@ -9,8 +9,9 @@ tables and writes ``bench/RESULTS_loop.md``:
    refinement solve / apply), validation and transfer of every round with at
    least 1e4 elements; the ratio (refinement + transfer) / solve that the issue
    targets at <= 25%; and the time per element of each stage (linear growth
-   means a flat column). Once with the default simple refinement (y-faces in
-   parametric squares) and once with the stable one (``--stable-max``).
+   means a flat column). Once with the stable refinement (the loop's default,
+   up to ``--stable-max`` elements) and once with the simple one (y-faces in
+   parametric squares).
 2. **DOFs for 1%.** DOFs that adaptive and uniform Q1 need on the L-shape to
    bring the energy error to 1% of the solution's energy norm: the first round
    at or below 1%, and the crossing interpolated in log-log between the two
@@ -40,7 +41,7 @@ STAGES = ("t_solve", "t_estimate", "t_mark", "t_refine", "t_validate", "t_transf
 
 
 def simple_step(mesh, split, history, previous=None, c: float = 1.0):
-    """The default refinement step as simple_refiner runs it, with its stage times.
+    """The simple refinement step as simple_refiner runs it, with its stage times.
 
     Returns the refined mesh, the transfer's candidate cells (None) and the
     times ``{"formulate", "tjoin", "apply"}``.
@@ -201,7 +202,7 @@ def dofs_for(result, norm: float, target: float = 0.01) -> tuple[int | None, flo
 def one_percent() -> list[str]:
     case = make_case("Q1")
     runs = [
-        ("adaptive Q1 (simple)", dict()),
+        ("adaptive Q1 (simple)", dict(refine="simple")),
         ("adaptive Q1 (stable)", dict(refine="stable")),
         ("uniform Q1", dict(uniform=True)),
     ]

@@ -151,7 +151,7 @@ class AdaptOptions:
     uniform: bool = False
     c: float = 1.0
     y_faces: str = "square"
-    refine: str = "simple"
+    refine: str = "stable"
     validate: bool = True
 
 
@@ -262,7 +262,7 @@ def square_faces(history: MeshHistory | None, n_faces: int) -> np.ndarray:
 def simple_refiner(
     c: float = 1.0, *, method: str = "auto", scheme: str = "simple", y_faces: str = "square"
 ) -> Refiner:
-    """The default refinement step: optimal refinement with y-penalty ``c``.
+    """The simple refinement step: optimal refinement with y-penalty ``c``.
 
     ``formulate(mesh, split, c=c, scheme=scheme, no_y=...)``, ``solve(problem,
     method)`` and ``apply_refinement(mesh, solution, history=history)``.
@@ -399,13 +399,20 @@ def adapt(
     uniform : bool
         Split every edge every round (1-to-4 everywhere), for comparison.
     c : float
-        y-configuration penalty of the default refinement step.
+        y-configuration penalty of the refinement step.
     y_faces : {"square", "all"}
-        Where the default refinement step may put y-configurations
-        (see :func:`simple_refiner`).
-    refine : {"simple", "stable"} or callable, optional
-        The refinement step: ``"simple"`` (default, :func:`simple_refiner`),
-        ``"stable"`` (:func:`stable_refiner`), or any :data:`Refiner`.
+        Where the simple refinement step may put y-configurations
+        (see :func:`simple_refiner`); ``"all"`` needs ``refine="simple"`` (or
+        None, which then means simple).
+    refine : {"stable", "simple"} or callable, optional
+        The refinement step: ``"stable"`` (:func:`stable_refiner`, paper Problem
+        13: earlier y-regions frozen or opened into regular grids), ``"simple"``
+        (:func:`simple_refiner`, Problem 6 with y-configurations in parametric
+        squares only), or any :data:`Refiner`. None (default): stable, or simple
+        for uniform rounds (which insert no y-configuration) and ``y_faces="all"``.
+        On the L-shape the stable step needs 2051 DOFs for 1% energy error
+        against 2608; on the elasticity bracket (``cases.bracket``) its estimate
+        converges at rate 0.5 against 0.4.
     mark_edges : callable, optional
         ``mark_edges(solution, indicators) -> (E,) bool`` replaces marking (for
         edge thresholds such as :func:`fem_adapt.mark.edges_above`).
@@ -460,6 +467,8 @@ def adapt(
             raise InvalidProblemError(
                 "mesh_format='xdmf' needs h5py: pip install 'fem-adapt[xdmf]'"
             ) from None
+    refine_fn = _refiner(refine, c, y_faces, uniform)
+    default = _default_refinement(uniform, y_faces)
     options = AdaptOptions(
         estimator=estimator if isinstance(estimator, str) else _name(estimator),
         marking="all" if uniform else marking,
@@ -469,13 +478,10 @@ def adapt(
         uniform=bool(uniform),
         c=float(c),
         y_faces=y_faces,
-        refine=refine
-        if isinstance(refine, str)
-        else ("simple" if refine is None else _name(refine)),
+        refine=refine if isinstance(refine, str) else _name(refine) if refine else default,
         validate=bool(validate),
     )
     estimate_fn = _estimator(estimator)
-    refine_fn = _refiner(refine, c, y_faces)
     outdir = _prepare_out(out, resume)
     state = _initial_state(mesh, outdir, resume, options, problem)
     if state.round > 0:
@@ -856,10 +862,23 @@ def _progress(progress: bool | None, rounds: int, start: int):
     return tqdm(total=rounds, initial=start, desc="adapt", unit="round", file=sys.stderr)
 
 
-def _refiner(refine, c: float, y_faces: str) -> Refiner:
-    if refine is None or refine == "simple":
+def _default_refinement(uniform: bool, y_faces: str) -> str:
+    # Uniform rounds split every edge: no y-configuration, nothing to keep stable;
+    # y-configurations outside parametric squares are the simple formulation's.
+    return "simple" if uniform or y_faces != "square" else "stable"
+
+
+def _refiner(refine, c: float, y_faces: str, uniform: bool = False) -> Refiner:
+    if refine is None:
+        refine = _default_refinement(uniform, y_faces)
+    if refine == "simple":
         return simple_refiner(c, y_faces=y_faces)
     if refine == "stable":
+        if y_faces != "square":
+            raise InvalidProblemError(
+                f"y_faces={y_faces!r} applies to refine='simple'; the stable refinement puts "
+                "y-configurations into parametric squares only"
+            )
         return stable_refiner(c)
     if callable(refine):
         return refine

@@ -12,7 +12,8 @@ Usage::
                                  [--theta T] [--marking {doerfler,maximum}]
                                  [--estimator {residual,kelly,zz}] [--isotropic]
                                  [--ratio R] [-c C] [--y-faces {square,all}]
-                                 [--stable] [--resume] [--no-meshes] [-v] [--quiet]
+                                 [--stable | --simple] [--resume] [--no-meshes] [-v]
+                                 [--quiet]
     fem-adapt --version
 
 ``run`` runs the adaptive loop (:func:`fem_adapt.adapt.adapt`) on a case of the
@@ -325,10 +326,21 @@ def _add_run(sub, common) -> None:
         help="where y-configurations may go (default: square faces of the original "
         "parametrisation)",
     )
-    run.add_argument(
+    refinement = run.add_mutually_exclusive_group()
+    refinement.add_argument(
         "--stable",
-        action="store_true",
-        help="stable refinement (paper Problem 13) instead of the simple formulation",
+        dest="refine",
+        action="store_const",
+        const="stable",
+        help="stable refinement (paper Problem 13; the default): earlier y-regions stay "
+        "frozen or open into regular grids",
+    )
+    refinement.add_argument(
+        "--simple",
+        dest="refine",
+        action="store_const",
+        const="simple",
+        help="simple refinement (paper Problem 6, y-configurations in parametric squares)",
     )
     run.add_argument(
         "--resume", action="store_true", help="continue from the last complete round in DIR"
@@ -729,9 +741,15 @@ def load_case(name: str, element: str = "Q1"):
 def _cmd_run(args: argparse.Namespace) -> int:
     from .adapt import adapt, convergence_rate, plot_convergence
 
-    if args.uniform and args.stable:
+    if args.uniform and args.refine:
         raise _UsageError(
-            "--uniform splits every edge every round: there is nothing for --stable to choose"
+            f"--uniform splits every edge every round: there is nothing for --{args.refine} "
+            "to choose"
+        )
+    if args.y_faces != "square" and args.refine != "simple" and not args.uniform:
+        raise _UsageError(
+            f"--y-faces {args.y_faces} applies to --simple; the stable refinement (the "
+            "default) puts y-configurations into parametric squares only"
         )
     case = load_case(args.case, args.element)
     out = Path(args.out)
@@ -755,7 +773,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         uniform=args.uniform,
         c=args.c,
         y_faces=args.y_faces,
-        refine="stable" if args.stable else "simple",
+        refine=args.refine,
         tol=args.tol,
         rounds=args.rounds,
         max_elements=args.max_elements,
@@ -767,7 +785,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         mesh_format=args.mesh_format,
         progress=None if not args.quiet else False,
     )
-    mode = "uniform" if args.uniform else ("adaptive, stable" if args.stable else "adaptive")
+    mode = "uniform" if args.uniform else f"adaptive, {args.refine or 'stable'}"
     title = f"{case.name}, {args.element}, {mode}"
     plot = plot_convergence(result.rows, out / "convergence.png", title=title)
     if not args.quiet:

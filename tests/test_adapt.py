@@ -442,6 +442,9 @@ def test_cli_run(tmp_path, capsys):
         (["run", "lshape"], "--out"),
         (["run", "lshape", "--out", "X", "--ratio", "0.5"], "expected a number >= 1"),
         (["run", "lshape", "--out", "X", "--uniform", "--stable"], "nothing for --stable"),
+        (["run", "lshape", "--out", "X", "--uniform", "--simple"], "nothing for --simple"),
+        (["run", "lshape", "--out", "X", "--y-faces", "all"], "applies to --simple"),
+        (["run", "lshape", "--out", "X", "--stable", "--simple"], "not allowed with"),
     ],
 )
 def test_cli_run_errors(tmp_path, capsys, args, message):
@@ -473,13 +476,42 @@ def test_stable_refinement_step_resumes(case, tmp_path):
     with np.load(tmp_path / "b" / "state" / "round_005.npz") as data:
         assert "regions_faces" in data
     with pytest.raises(AdaptError, match="other options"):
-        adapt(case.problem, case.mesh, rounds=8, out=tmp_path / "b", resume=True)
+        adapt(case.problem, case.mesh, rounds=8, out=tmp_path / "b", resume=True, refine="simple")
+    # The default is the stable step: it resumes the stable run.
+    assert len(adapt(case.problem, case.mesh, rounds=8, out=tmp_path / "b", resume=True).rows) == 8
 
 
 def test_cli_run_stable(tmp_path, capsys):
     assert main(["run", "lshape", "--out", str(tmp_path), "--rounds", "3", "--stable"]) == 0
     assert "stable" in capsys.readouterr().out
     assert json.loads((tmp_path / "history.json").read_text())["options"]["refine"] == "stable"
+
+
+@pytest.mark.parametrize(
+    ("flags", "refine"), [([], "stable"), (["--simple"], "simple"), (["--uniform"], "simple")]
+)
+def test_cli_run_refines_stably_by_default(tmp_path, capsys, flags, refine):
+    """Issue 4's loop uses the stable formulation; --simple (and uniform rounds,
+    which insert no y-configuration) the simple one."""
+    assert main(["run", "lshape", "--out", str(tmp_path), "--rounds", "3", *flags]) == 0
+    options = json.loads((tmp_path / "history.json").read_text())["options"]
+    assert options["refine"] == refine
+
+
+def test_adapt_default_refinement_and_y_faces(case):
+    stable = adapt(case.problem, case.mesh, rounds=4)
+    simple = adapt(case.problem, case.mesh, rounds=4, refine="simple")
+    assert stable.rows[-1]["elements"] != simple.rows[-1]["elements"]
+    assert strip(adapt(case.problem, case.mesh, rounds=4, refine="stable").rows) == strip(
+        stable.rows
+    )
+    # y anywhere is the simple formulation's rule: None follows it, stable refuses it.
+    loose = adapt(case.problem, case.mesh, rounds=3, y_faces="all")
+    assert strip(loose.rows) == strip(
+        adapt(case.problem, case.mesh, rounds=3, y_faces="all", refine="simple").rows
+    )
+    with pytest.raises(InvalidProblemError, match="applies to refine='simple'"):
+        adapt(case.problem, case.mesh, rounds=3, y_faces="all", refine="stable")
 
 
 def test_cli_run_xdmf(tmp_path, capsys):

@@ -43,7 +43,7 @@ def test_lshape_notebook_runs_and_shows_the_rates():
 
     ns = run_notebook(NOTEBOOKS / "lshape.ipynb")
     runs = ns["runs"]
-    assert set(runs) == {"adaptive Q1", "uniform Q1", "adaptive Q1, stable", "adaptive Q2"}
+    assert set(runs) == {"adaptive Q1", "uniform Q1", "adaptive Q1, simple", "adaptive Q2"}
 
     def rate(label):
         r = runs[label]
@@ -51,13 +51,14 @@ def test_lshape_notebook_runs_and_shows_the_rates():
 
     # The rates the notebook prints, against the theory (issue 4's bands).
     assert rate("adaptive Q1") >= 0.45
-    assert rate("adaptive Q1, stable") >= 0.45
+    assert rate("adaptive Q1, simple") >= 0.45
     assert rate("uniform Q1") <= 0.36
     assert rate("adaptive Q2") >= 0.9
     # The mesh its last cell draws is refined towards the re-entrant corner: cells
-    # beside it are typically a hundred times smaller than cells away from it.
+    # beside it are typically 60 (stable) to a hundred (simple) times smaller than
+    # cells away from it.
     mesh = runs["adaptive Q1"].mesh
     x, y = mesh.p[:, mesh.t]  # (4, M) each
     area = 0.5 * np.abs((x * np.roll(y, -1, axis=0) - np.roll(x, -1, axis=0) * y).sum(axis=0))
     dist = np.hypot(x.mean(axis=0), y.mean(axis=0))
-    assert np.median(area[dist < 0.05]) < 0.01 * np.median(area[dist > 0.5])
+    assert np.median(area[dist < 0.05]) < 0.03 * np.median(area[dist > 0.5])
