@@ -6,6 +6,7 @@ Usage::
                                      [--split-where EXPR] [-c C] [--three]
                                      [--solver {auto,tjoin,milp} | --naive]
                                      [--time-limit SECONDS] [--stats-json FILE]
+                                     [--png FILE [--png-window XMIN XMAX YMIN YMAX]]
                                      [-v] [--quiet]
     fem-adapt run CASE --out DIR [--element {Q1,Q2}] [--uniform] [--max-dofs N]
                                  [--max-elements N] [--rounds K] [--tol TOL]
@@ -233,6 +234,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     refine.add_argument(
         "--stats-json", metavar="FILE", help="also write the statistics as JSON to FILE"
+    )
+    refine.add_argument(
+        "--png",
+        metavar="FILE",
+        help="also draw the refined mesh (the last round's) as PNG, y-configurations shaded",
+    )
+    refine.add_argument(
+        "--png-window",
+        nargs=4,
+        type=float,
+        metavar=("XMIN", "XMAX", "YMIN", "YMAX"),
+        help="the part of the plane the PNG shows (default: the whole mesh)",
     )
     refine.set_defaults(func=_cmd_refine)
     _add_run(sub, common)
@@ -553,13 +566,17 @@ def _round_path(out_path: Path, k: int) -> Path:
     return out_path.with_name(f"{out_path.stem}_round{k}{out_path.suffix}")
 
 
-def _check_distinct_paths(input_path: str, out_path: Path, rounds: int, stats_json) -> None:
+def _check_distinct_paths(
+    input_path: str, out_path: Path, rounds: int, stats_json, png=None
+) -> None:
     """No output may overwrite the input mesh or another output."""
     named = [("-o", out_path)]
     if rounds > 1:
         named += [(f"round {k}", _round_path(out_path, k)) for k in range(1, rounds + 1)]
     if stats_json:
         named.append(("--stats-json", Path(stats_json)))
+    if png:
+        named.append(("--png", Path(png)))
     seen: dict[Path, str] = {Path(input_path).resolve(): "the input mesh"}
     for what, path in named:
         key = path.resolve()
@@ -571,7 +588,7 @@ def _check_distinct_paths(input_path: str, out_path: Path, rounds: int, stats_js
 def _cmd_refine(args: argparse.Namespace) -> int:
     # Imported here so that --version and --help work even if a solver backend is broken.
     from .formulation import formulate
-    from .io import read_mesh, stage_mesh, stage_text
+    from .io import _check_target, read_mesh, stage_mesh, stage_text
     from .naive import naive_solution
     from .solve import solve
     from .stable import refine_stable
@@ -591,7 +608,17 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             "each round: with --rounds use --split-boundary or --split-where"
         )
     out_path = Path(args.output)
-    _check_distinct_paths(args.input, out_path, args.rounds, args.stats_json)
+    _check_distinct_paths(args.input, out_path, args.rounds, args.stats_json, args.png)
+    if args.png_window and not args.png:
+        raise _UsageError("--png-window needs --png FILE")
+    if args.png:
+        from .plot import _window
+
+        _window(args.png_window)
+    # Where the outputs go, before a solve that may take minutes.
+    for target in (out_path, args.stats_json, args.png):
+        if target:
+            _check_target(Path(target))
     started = time.perf_counter()
     mesh = read_mesh(args.input)
     scheme = "three" if args.three else "simple"
@@ -682,6 +709,18 @@ def _cmd_refine(args: argparse.Namespace) -> int:
         if args.stats_json:
             payload = all_stats if args.rounds > 1 else all_stats[0]
             staged.append(stage_text(args.stats_json, json.dumps(payload, indent=2) + "\n"))
+        if args.png:
+            from .io import stage_bytes
+            from .plot import mesh_png, y_faces
+
+            picture = mesh_png(
+                refined.mesh,
+                shade=y_faces(refined),
+                window=args.png_window,
+                title=f"{Path(args.input).name} refined: {solution.n_y} y, "
+                f"{solution.n_splits} splits",
+            )
+            staged.append(stage_bytes(args.png, picture))
         done: list[Path] = []
         try:
             for s in staged:

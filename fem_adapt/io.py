@@ -551,10 +551,15 @@ def _staging_dir(path: Path) -> Path:
 
 def stage_text(path: str | os.PathLike, text: str) -> StagedWrite:
     """Write ``text`` to a staged file for ``path``; see :class:`StagedWrite`."""
+    return stage_bytes(path, text.encode("utf-8"))
+
+
+def stage_bytes(path: str | os.PathLike, data: bytes) -> StagedWrite:
+    """Write ``data`` to a staged file for ``path``; see :class:`StagedWrite`."""
     path = Path(path)
     staged = StagedWrite(path, _staging_dir(path))
     try:
-        staged.staged_path.write_text(text, encoding="utf-8")
+        staged.staged_path.write_bytes(data)
     except OSError as e:
         staged.discard()
         raise MeshWriteError(f"{path}: cannot write: {e.strerror or e}") from e

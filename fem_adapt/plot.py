@@ -1,0 +1,175 @@
+"""Pictures of quad meshes (matplotlib, imported on first use).
+
+``plot_mesh`` draws every edge once (a ``LineCollection``, so a million-cell mesh
+is one draw call) and shades chosen cells, for example the y-configurations a
+refinement inserted::
+
+    from fem_adapt.plot import plot_mesh, y_faces
+    plot_mesh(refined.mesh, "refined.png", shade=y_faces(refined), window=(-0.1, 1.1, -0.3, 0.3))
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InvalidProblemError
+
+__all__ = ["mesh_png", "plot_mesh", "y_faces"]
+
+
+def y_faces(refined) -> np.ndarray:
+    """(M',) bool: the cells of a refinement that belong to a y-configuration.
+
+    ``refined`` is a :class:`~fem_adapt.templates.RefinedMesh` or a
+    :class:`~fem_adapt.stable.StableRefinedMesh` (its ``refined``).
+    """
+    core = getattr(refined, "refined", refined)
+    label = getattr(core, "y_region", None)
+    if label is None:
+        raise InvalidProblemError(
+            f"y_faces expects a RefinedMesh (with y_region), got {type(refined).__name__}"
+        )
+    return np.asarray(label) >= 0
+
+
+def _window(window) -> tuple[float, float, float, float] | None:
+    if window is None:
+        return None
+    try:
+        x0, x1, y0, y1 = (float(v) for v in window)
+    except (TypeError, ValueError):
+        raise InvalidProblemError(
+            f"window must be (xmin, xmax, ymin, ymax), got {window!r}"
+        ) from None
+    if not (np.isfinite([x0, x1, y0, y1]).all() and x0 < x1 and y0 < y1):
+        raise InvalidProblemError(
+            f"window must have xmin < xmax and ymin < ymax, got {(x0, x1, y0, y1)}"
+        )
+    return x0, x1, y0, y1
+
+
+def plot_mesh(
+    mesh,
+    path: str | os.PathLike | None = None,
+    *,
+    shade: np.ndarray | None = None,
+    window=None,
+    title: str = "",
+    ax=None,
+    dpi: int = 150,
+):
+    """Draw a quad mesh; write it as PNG when ``path`` is given.
+
+    Parameters
+    ----------
+    mesh : skfem.MeshQuad1
+        ``p`` (2, N) and ``t`` (4, M).
+    path : str or path-like, optional
+        PNG file, written atomically (a temporary file renamed into place).
+    shade : (M,) bool array, optional
+        Cells to fill (e.g. :func:`y_faces`).
+    window : (xmin, xmax, ymin, ymax), optional
+        The part of the plane to show; default the whole mesh. Only the edges
+        that reach into it are drawn.
+    title : str
+    ax : matplotlib Axes, optional
+        Draw into these axes instead of a new figure (then nothing is written
+        unless ``path`` is given too).
+    dpi : int
+
+    Returns
+    -------
+    matplotlib.axes.Axes
+    """
+    if not (hasattr(mesh, "p") and hasattr(mesh, "t")):
+        raise InvalidProblemError(
+            f"plot_mesh expects a mesh with p and t (skfem MeshQuad1), got {type(mesh).__name__}"
+        )
+    p = np.asarray(mesh.p, dtype=np.float64)
+    t = np.asarray(mesh.t, dtype=np.int64)
+    m = t.shape[1]
+    if shade is not None:
+        shade = np.asarray(shade)
+        if shade.dtype != bool or shade.shape != (m,):
+            raise InvalidProblemError(
+                f"shade must be a ({m},) bool array (one entry per cell), got "
+                f"{shade.dtype} {shade.shape}"
+            )
+    box = _window(window)
+    import matplotlib
+
+    if ax is None:
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection, PolyCollection
+
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(7, 6))
+    else:
+        fig = ax.figure
+    a = t.ravel()
+    b = np.roll(t, -1, axis=0).ravel()
+    edges = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1), axis=0)
+    segments = p[:, edges].transpose(1, 2, 0)  # (E, 2 ends, 2 coords)
+    cells = p[:, t].transpose(2, 1, 0)  # (M, 4, 2)
+    if box is not None:
+        x0, x1, y0, y1 = box
+        lo, hi = segments.min(axis=1), segments.max(axis=1)
+        seen = (hi[:, 0] >= x0) & (lo[:, 0] <= x1) & (hi[:, 1] >= y0) & (lo[:, 1] <= y1)
+        segments = segments[seen]
+        clo, chi = cells.min(axis=1), cells.max(axis=1)
+        in_box = (chi[:, 0] >= x0) & (clo[:, 0] <= x1) & (chi[:, 1] >= y0) & (clo[:, 1] <= y1)
+    else:
+        in_box = np.ones(m, dtype=bool)
+    width = 0.6 if len(segments) < 2e4 else 0.25
+    if shade is not None and (shade & in_box).any():
+        ax.add_collection(
+            PolyCollection(
+                cells[shade & in_box], facecolor="tab:orange", edgecolor="none", alpha=0.6
+            )
+        )
+    ax.add_collection(LineCollection(segments, colors="k", linewidths=width))
+    if box is None:
+        ax.set_xlim(p[0].min(), p[0].max())
+        ax.set_ylim(p[1].min(), p[1].max())
+    else:
+        ax.set_xlim(box[0], box[1])
+        ax.set_ylim(box[2], box[3])
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title)
+    if path is not None:
+        from .io import stage_bytes
+
+        fig.tight_layout()
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=dpi)
+        stage_bytes(Path(path), buffer.getvalue()).commit()
+    if own:
+        plt.close(fig)
+    return ax
+
+
+def mesh_png(mesh, **kwargs) -> bytes:
+    """The PNG bytes of :func:`plot_mesh` ``(mesh, **kwargs)`` (for a caller that
+    writes them with other files, all or nothing)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    dpi = kwargs.pop("dpi", 150)
+    fig, ax = plt.subplots(figsize=(7, 6))
+    try:
+        plot_mesh(mesh, ax=ax, **kwargs)
+        fig.tight_layout()
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=dpi)
+    finally:
+        plt.close(fig)
+    return buffer.getvalue()
