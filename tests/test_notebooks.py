@@ -34,7 +34,7 @@ def run_notebook(path: Path) -> dict:
 
 
 def test_every_notebook_is_listed():
-    assert sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")) == ["lshape.ipynb"]
+    assert sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")) == ["bracket.ipynb", "lshape.ipynb"]
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
@@ -62,3 +62,25 @@ def test_lshape_notebook_runs_and_shows_the_rates():
     area = 0.5 * np.abs((x * np.roll(y, -1, axis=0) - np.roll(x, -1, axis=0) * y).sum(axis=0))
     dist = np.hypot(x.mean(axis=0), y.mean(axis=0))
     assert np.median(area[dist < 0.05]) < 0.03 * np.median(area[dist > 0.5])
+
+
+def test_bracket_notebook_runs_and_shows_the_rates():
+    from fem_adapt.adapt import convergence_rate
+
+    ns = run_notebook(NOTEBOOKS / "bracket.ipynb")
+    runs = ns["runs"]
+    assert set(runs) == {"stable", "simple", "uniform"}
+
+    def rate(label):
+        r = runs[label]
+        return convergence_rate(r.column("dofs"), r.column("estimate"))
+
+    # What the notebook prints: the stable loop near the optimal 0.5, uniform
+    # refinement held back by the corner (about l / 2 asymptotically, l = 0.5445).
+    assert rate("stable") >= 0.44
+    assert rate("uniform") <= 0.38
+    assert rate("stable") > rate("simple")
+    # The zoomed pictures show the corner cells.
+    for ax in ns["axs"]:
+        assert ax.get_xlim() == (-0.25, 0.25) and len(ax.collections[-1].get_segments()) > 100
+    assert all(r["min_angle_deg"] >= 44.99 for r in runs["stable"].rows)
