@@ -780,9 +780,11 @@ def _check_loop_arguments(*, rounds, ratio, theta, c, tol, max_dofs, max_element
     if tol is not None:
         number("tol", tol, lambda v: math.isfinite(v) and v > 0, "a finite number > 0")
     for name, value in (("max_dofs", max_dofs), ("max_elements", max_elements)):
-        if value is not None and (
-            isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1
-        ):
+        # A whole float such as 1e6 is a count too (budgets are often written so).
+        whole = isinstance(value, (int, np.integer)) or (
+            isinstance(value, (float, np.floating)) and math.isfinite(value) and value == int(value)
+        )
+        if value is not None and (isinstance(value, bool) or not whole or value < 1):
             raise InvalidProblemError(f"{name} must be an integer >= 1, got {value!r}")
 
 

@@ -567,6 +567,14 @@ def test_cli_run_without_a_budget_stops_at_the_default_one(tmp_path, capsys, mon
     assert "stopping before" not in capsys.readouterr().err
 
 
+def test_adapt_takes_whole_float_budgets(case):
+    """``max_elements=1e6`` had been refused (the benchmarks pass such budgets)."""
+    as_float = adapt(case.problem, case.mesh, rounds=20, max_elements=5e2)
+    as_int = adapt(case.problem, case.mesh, rounds=20, max_elements=500)
+    assert as_float.stop == as_int.stop == "max_elements"
+    assert strip(as_float.rows) == strip(as_int.rows)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
@@ -574,6 +582,8 @@ def test_cli_run_without_a_budget_stops_at_the_default_one(tmp_path, capsys, mon
         ({"max_dofs": 0}, "max_dofs must be an integer >= 1, got 0"),
         ({"max_dofs": -5}, "max_dofs must be an integer >= 1"),
         ({"max_elements": 0}, "max_elements must be an integer >= 1"),
+        ({"max_elements": 2.5e3 + 0.5}, "max_elements must be an integer >= 1"),
+        ({"max_dofs": float("inf")}, "max_dofs must be an integer >= 1"),
         ({"tol": -1.0}, "tol must be a finite number > 0"),
         ({"tol": float("nan")}, "tol must be a finite number > 0"),
         ({"theta": 0.0}, r"theta must be in \(0, 1\]"),

@@ -1,0 +1,63 @@
+"""The benchmark scripts' building blocks on tiny inputs.
+
+The benchmarks run for minutes and are not part of the suite, so an API change
+could break them unseen: a check of adapt()'s budgets refused bench_stable's
+``max_elements=1e6`` after its last run. These runs take seconds; they check
+that each piece still runs and that its own cross-checks hold.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+
+from fem_adapt.meshes import grid
+
+BENCH = Path(__file__).resolve().parent.parent / "bench"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(f"_bench_{name}", BENCH / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_stable_pieces(capsys):
+    bench = _load("bench_stable")
+    rows: list[dict] = []
+    bench.run("grid 12x12 segment", 12, bench.boundary_segment, 2, 1.0, 10.0, rows)
+    bench.adaptive_rounds(2.5e4, 1.0, 0, rows)  # a float budget, as main() passes it
+    assert [r["case"] for r in rows[:2]] == ["grid 12x12 segment"] * 2
+    assert any(r["case"] == "L-shape adaptive" and r["quads"] >= 10_000 for r in rows)
+    for r in rows:
+        assert r["optimal"] and math.isfinite(r["ratio"]) and r["faces_out"] > r["quads"]
+        if r["milp_obj"] is not None:  # the exact solvers agree
+            assert r["objective"] == pytest.approx(r["milp_obj"])
+    assert rows[0]["milp_obj"] is not None
+
+
+def test_bench_loop_pieces():
+    bench = _load("bench_loop")
+    timed = bench.Timed(bench.simple_step, keep_min=500, keep_max=5000)
+    result, _ = bench.run_rounds(timed, 2, 3000)
+    table = bench.rounds_table(result, timed.parts, 0)
+    refined_rounds = [r for r in result.rows if r["splits"] is not None]
+    assert len(table) == 2 + len(refined_rounds) and table[2].startswith("| 0 |")
+    assert timed.inputs, "no round was kept for the replay"
+    replay = bench.replay_table(timed.inputs, repeats=1)
+    assert len(replay) == 2 + len(timed.inputs)
+    assert all(line.rstrip().endswith("|") and "%" in line for line in replay[2:])
+    stable = bench.Timed(bench.stable_step, keep_min=500, keep_max=5000)
+    result, _ = bench.run_rounds(stable, 2, 3000)
+    assert len(bench.replay_table(stable.inputs, repeats=1, stable=True)) == 2 + len(stable.inputs)
+
+
+def test_bench_refine_pieces():
+    bench = _load("bench_refine")
+    row = bench.run_case("grid 12x12", grid(12, 12), bench.circle_crossing, 10.0, 10.0)
+    assert row["optimal"] and row["objective"] == pytest.approx(row["milp_objective"])
+    assert row["naive_faces"] >= row["faces_out"] > row["quads"]
