@@ -6,9 +6,10 @@
 1. **solve** on the current mesh,
 2. **estimate** the error per element (and per reference direction),
 3. stop on tolerance or the round limit, else **mark** the edge set S,
-4. **refine** (a pluggable step: by default the optimal 2-refinement
-   ``formulate`` + ``solve`` + ``apply_refinement`` with y-penalty ``c``) and
-   validate the new mesh,
+4. **refine** (a pluggable step: by default the stable formulation,
+   :func:`stable_refiner`, paper Problem 13 with y-penalty ``c``, whose
+   y-regions travel from round to round; :func:`simple_refiner` for Problem 6)
+   and validate the new mesh,
 5. **transfer** the solution to the new mesh through the parent map,
 6. stop when the new mesh exceeds the element or DOF budget.
 
@@ -19,7 +20,8 @@ Every round appends one row to ``history.csv`` / ``history.json`` (columns in
 continues from the last complete round with identical results.
 
 ``mesh_format="xdmf"`` writes ``round_XXX.xdmf`` instead, with the arrays
-inline as XML (one self-contained file, no h5py needed).
+inline as XML (one self-contained file; h5py must be installed all the same,
+since meshio's XDMF writer imports it).
 """
 
 from __future__ import annotations
