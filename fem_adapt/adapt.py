@@ -484,10 +484,14 @@ def adapt(
         validate=bool(validate),
     )
     estimate_fn = _estimator(estimator)
+    if not resume:
+        _check_initial_budget(mesh, problem, max_elements, max_dofs)
     outdir = _prepare_out(out, resume)
     state = _initial_state(mesh, outdir, resume, options, problem)
     if state.round > 0:
         _check_resumed_budget(state, problem, max_elements, max_dofs)
+    elif resume:  # nothing was saved: the run starts on the first mesh after all
+        _check_initial_budget(mesh, problem, max_elements, max_dofs)
     rows: list[dict] = list(state.rows)
     if state.round >= rounds:
         raise AdaptError(
@@ -790,6 +794,21 @@ def _check_loop_arguments(*, rounds, ratio, theta, c, tol, max_dofs, max_element
             raise InvalidProblemError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+def _check_initial_budget(mesh, problem, max_elements, max_dofs) -> None:
+    """The first mesh over the budget: refused, since solving it would break the
+    budget's promise (a run never solves more than it allows)."""
+    element = getattr(problem, "skfem_element", None)
+    sizes = [("elements", "max_elements", mesh.t.shape[1], max_elements)]
+    if callable(element) and max_dofs is not None:
+        sizes.append(("DOFs", "max_dofs", _n_dofs(element(), mesh), max_dofs))
+    for what, name, n, limit in sizes:
+        if limit is not None and n > limit:
+            raise InvalidProblemError(
+                f"the initial mesh has {n} {what}, over {name}={limit:g}: nothing can be "
+                "solved within the budget"
+            )
+
+
 def _check_resumed_budget(state: _State, problem, max_elements, max_dofs) -> None:
     """A saved next mesh over this run's budget: an error, not a solve past it (a
     run that is not resumed stops before solving such a mesh)."""
@@ -875,6 +894,11 @@ def _default_refinement(uniform: bool, y_faces: str) -> str:
 def _refiner(refine, c: float, y_faces: str, uniform: bool = False) -> Refiner:
     if refine is None:
         refine = _default_refinement(uniform, y_faces)
+    elif uniform and refine == "stable":
+        raise InvalidProblemError(
+            "uniform=True splits every edge every round: there is nothing for the stable "
+            "refinement to choose (leave refine unset)"
+        )
     if refine == "simple":
         return simple_refiner(c, y_faces=y_faces)
     if refine == "stable":
@@ -1202,7 +1226,9 @@ def _initial_state(mesh, outdir, resume: bool, options: AdaptOptions, problem) -
             raise
         except Exception as e:
             raise AdaptError(f"cannot read {path}: {e}", round=0, stage="resume") from e
-    log.info("resume: no complete refined round in %s, starting from round 0", outdir)
+    log.warning(
+        "resume: nothing to resume in %s (no complete refined round): starting from round 0", outdir
+    )
     return _State(round=0, mesh=mesh)
 
 

@@ -188,15 +188,18 @@ def build_parser() -> argparse.ArgumentParser:
     form.add_argument(
         "--stable",
         dest="stable",
-        action="store_true",
-        default=True,
-        help="stable formulation (paper Problem 13; the default): y-regions open into "
-        "regular grids, no y in faces that are not parametric squares",
+        action="store_const",
+        const=True,
+        default=None,
+        help="stable formulation (paper Problem 13; the default, except with --three and "
+        "--naive, which use the simple one): y-regions open into regular grids, no y in "
+        "faces that are not parametric squares",
     )
     form.add_argument(
         "--simple",
         dest="stable",
-        action="store_false",
+        action="store_const",
+        const=False,
         help="simple formulation (paper Problem 6)",
     )
     refine.add_argument(
@@ -256,7 +259,14 @@ def _count(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        # 2e5 is a count too (the Python API takes such budgets).
+        try:
+            number = float(text)
+        except ValueError:
+            number = math.nan
+        if not (math.isfinite(number) and number == int(number)):
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        value = int(number)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
     return value
@@ -301,7 +311,7 @@ def _add_run(sub, common) -> None:
         "--max-elements nor --tol is given)",
     )
     run.add_argument("--max-elements", type=_count, metavar="N", help="never solve more elements")
-    run.add_argument("--rounds", type=_count, default=20, metavar="K", help="default: 20")
+    run.add_argument("--rounds", type=_count, metavar="K", help="default: 20")
     run.add_argument("--tol", type=_positive, metavar="TOL", help="stop at estimate <= TOL")
     run.add_argument(
         "--theta", type=_fraction, default=0.5, metavar="T", help="marking fraction (0.5)"
@@ -614,7 +624,12 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     if args.png:
         from .plot import _window
 
-        _window(args.png_window)
+        if Path(args.png).suffix.lower() != ".png":
+            raise _UsageError(f"--png writes a PNG image: name it *.png, got {args.png}")
+        try:
+            _window(args.png_window)
+        except InvalidProblemError as err:
+            raise _UsageError(f"--png-window: {err}") from None
     # Where the outputs go, before a solve that may take minutes.
     for target in (out_path, args.stats_json, args.png):
         if target:
@@ -622,7 +637,12 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     mesh = read_mesh(args.input)
     scheme = "three" if args.three else "simple"
-    stable = args.stable and not args.three and not args.naive
+    if args.stable and (args.three or args.naive):
+        raise _UsageError(
+            f"--stable does not combine with --{'three' if args.three else 'naive'}, which "
+            "uses the simple formulation"
+        )
+    stable = args.stable is not False and not args.three and not args.naive
     history, regions = None, None
     all_stats, staged = [], []
     try:
@@ -739,6 +759,10 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             if args.rounds > 1:
                 print(f"round {stats['round']}")
             _print_stats(stats, stats["output"])
+        also = [str(out_path)] if args.rounds > 1 else []
+        also += [p for p in (args.stats_json, args.png) if p]
+        if also:
+            print(f"{'also':<9}  {', '.join(also)}")
     return EXIT_OK
 
 
@@ -800,7 +824,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if max_dofs is None and args.max_elements is None and args.tol is None:
         # The mesh grows 2.5 to 3 times a round: 20 rounds unbounded outgrow any memory.
         max_dofs = RUN_DEFAULT_DOFS
-        logger.warning("no --max-dofs, --max-elements or --tol: stopping before %d DOFs", max_dofs)
+        if args.rounds is None:  # with --rounds K the user bounded the run already
+            logger.warning(
+                "no --max-dofs, --max-elements, --tol or --rounds: stopping before %d DOFs",
+                max_dofs,
+            )
+    rounds = 20 if args.rounds is None else args.rounds
     result = adapt(
         case.problem,
         case.mesh,
@@ -814,7 +843,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         y_faces=args.y_faces,
         refine=args.refine,
         tol=args.tol,
-        rounds=args.rounds,
+        rounds=rounds,
         max_elements=args.max_elements,
         max_dofs=max_dofs,
         exact_norm=case.exact_norm,

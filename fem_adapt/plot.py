@@ -45,7 +45,9 @@ def _window(window) -> tuple[float, float, float, float] | None:
         raise InvalidProblemError(
             f"window must be (xmin, xmax, ymin, ymax), got {window!r}"
         ) from None
-    if not (np.isfinite([x0, x1, y0, y1]).all() and x0 < x1 and y0 < y1):
+    if not np.isfinite([x0, x1, y0, y1]).all():
+        raise InvalidProblemError(f"window must be finite, got {(x0, x1, y0, y1)}")
+    if not (x0 < x1 and y0 < y1):
         raise InvalidProblemError(
             f"window must have xmin < xmax and ymin < ymax, got {(x0, x1, y0, y1)}"
         )
@@ -78,7 +80,9 @@ def plot_mesh(
     title : str
     ax : matplotlib Axes, optional
         Draw into these axes instead of a new figure (then nothing is written
-        unless ``path`` is given too).
+        unless ``path`` is given too). Without ``ax`` and ``path`` the drawing goes
+        into a new pyplot figure, left open to be shown; with ``path`` only, into
+        a figure outside pyplot (the backend is never changed).
     dpi : int
 
     Returns
@@ -100,18 +104,19 @@ def plot_mesh(
                 f"{shade.dtype} {shade.shape}"
             )
     box = _window(window)
-    import matplotlib
-
-    if ax is None:
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    if isinstance(dpi, bool) or not isinstance(dpi, (int, np.integer)) or dpi < 1:
+        raise InvalidProblemError(f"dpi must be an integer >= 1, got {dpi!r}")
     from matplotlib.collections import LineCollection, PolyCollection
 
-    own = ax is None
-    if own:
+    if ax is not None:
+        fig = ax.figure
+    elif path is None:
+        import matplotlib.pyplot as plt
+
+        # The caller's backend and a figure left open, to be shown.
         fig, ax = plt.subplots(figsize=(7, 6))
     else:
-        fig = ax.figure
+        fig, ax = _figure()
     a = t.ravel()
     b = np.roll(t, -1, axis=0).ravel()
     edges = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1), axis=0)
@@ -146,30 +151,28 @@ def plot_mesh(
     if path is not None:
         from .io import stage_bytes
 
-        fig.tight_layout()
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=dpi)
-        stage_bytes(Path(path), buffer.getvalue()).commit()
-    if own:
-        plt.close(fig)
+        stage_bytes(Path(path), _png(fig, dpi)).commit()
     return ax
 
 
-def mesh_png(mesh, **kwargs) -> bytes:
+def _figure():
+    """A figure outside pyplot: no backend switch, nothing left open."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 6))
+    return fig, fig.subplots()
+
+
+def _png(fig, dpi: int) -> bytes:
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
+    return buffer.getvalue()
+
+
+def mesh_png(mesh, *, dpi: int = 150, **kwargs) -> bytes:
     """The PNG bytes of :func:`plot_mesh` ``(mesh, **kwargs)`` (for a caller that
     writes them with other files, all or nothing)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    dpi = kwargs.pop("dpi", 150)
-    fig, ax = plt.subplots(figsize=(7, 6))
-    try:
-        plot_mesh(mesh, ax=ax, **kwargs)
-        fig.tight_layout()
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=dpi)
-    finally:
-        plt.close(fig)
-    return buffer.getvalue()
+    fig, ax = _figure()
+    plot_mesh(mesh, ax=ax, dpi=dpi, **kwargs)
+    return _png(fig, dpi)

@@ -297,6 +297,22 @@ def _check_state(topo: QuadTopology, history, regions: YRegions) -> None:
             raise InvalidProblemError(
                 f"history describes {n} faces, the mesh has {m}: it belongs to another mesh"
             )
+        from .templates import _bilinear
+
+        # Each face's parametric corners, mapped through its origin quad, land on
+        # its own corners (up to the small drift of vertices placed in bilinear
+        # cells); a history of another mesh with as many faces lands elsewhere.
+        corners = topo.p[:, topo.t]  # (2, 4, M)
+        mapped = _bilinear(history.origin_corners, history.param[0], history.param[1])
+        off = np.abs(mapped - corners).max(axis=(0, 1))
+        radius = np.abs(corners - corners.mean(axis=1, keepdims=True)).max(axis=(0, 1))
+        far = np.flatnonzero(off > 0.5 * radius)
+        if far.size:
+            raise InvalidProblemError(
+                f"history does not describe this mesh: the parametric corners of faces "
+                f"{_preview(far)} map to points up to {off[far].max():.3g} away from their "
+                "corners (it belongs to another mesh with as many faces)"
+            )
     if not isinstance(regions, YRegions):
         raise InvalidProblemError(f"regions must be YRegions, got {type(regions).__name__}")
     r = regions.n_regions

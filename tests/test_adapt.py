@@ -558,13 +558,38 @@ def test_cli_run_without_a_budget_stops_at_the_default_one(tmp_path, capsys, mon
     out = tmp_path / "o"
     assert main(["run", "lshape", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert "no --max-dofs, --max-elements or --tol: stopping before 300 DOFs" in err
+    assert "no --max-dofs, --max-elements, --tol or --rounds: stopping before 300 DOFs" in err
     rows = read_csv(out / "history.csv")
     assert rows[-1]["stop"] == "max_dofs"
     assert all(int(r["dofs"]) <= 300 for r in rows)
     # Any budget of one's own replaces it.
     assert main(["run", "lshape", "--out", str(out), "--rounds", "2", "--quiet"]) == 0
     assert "stopping before" not in capsys.readouterr().err
+
+
+def test_adapt_refuses_a_first_mesh_over_the_budget(case, tmp_path):
+    """It had solved the first mesh anyway (42 DOFs under max_dofs=10)."""
+    n_cells = case.mesh.t.shape[1]
+    for kwargs, message in (
+        ({"max_dofs": 10}, "the initial mesh has .* DOFs, over max_dofs=10"),
+        ({"max_elements": n_cells - 1}, f"the initial mesh has {n_cells} elements"),
+    ):
+        with pytest.raises(InvalidProblemError, match=message):
+            adapt(case.problem, case.mesh, rounds=3, out=tmp_path / "o", **kwargs)
+        assert not (tmp_path / "o").exists()
+    assert len(adapt(case.problem, case.mesh, rounds=3, max_elements=n_cells).rows) == 1
+
+
+def test_resume_with_nothing_saved_says_so(case, tmp_path, caplog):
+    with caplog.at_level("WARNING", logger="fem_adapt.adapt"):
+        result = adapt(case.problem, case.mesh, rounds=2, out=tmp_path / "new", resume=True)
+    assert result.rows[0]["round"] == 0
+    assert "nothing to resume" in caplog.text
+
+
+def test_uniform_refuses_the_stable_step(case):
+    with pytest.raises(InvalidProblemError, match="nothing for the stable refinement"):
+        adapt(case.problem, case.mesh, rounds=2, uniform=True, refine="stable")
 
 
 def test_adapt_takes_whole_float_budgets(case):
@@ -598,3 +623,15 @@ def test_adapt_checks_its_numbers_before_solving_or_writing(case, tmp_path, kwar
     with pytest.raises(InvalidProblemError, match=message):
         adapt(case.problem, case.mesh, out=tmp_path / "o", **kwargs)
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_counts_take_whole_floats():
+    """--max-dofs 1e4 had been refused while adapt(max_dofs=1e4) is accepted."""
+    import argparse
+
+    from fem_adapt.cli import _count
+
+    assert _count("1e4") == 10_000 and _count("250") == 250
+    for text in ("2.5", "inf", "nan", "0", "-3", "x"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _count(text)

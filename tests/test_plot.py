@@ -72,6 +72,8 @@ def test_plot_mesh_names_bad_input(tmp_path):
         (dict(shade=np.ones(9)), "bool array"),
         (dict(window=(1, 0, 0, 1)), "xmin < xmax"),
         (dict(window=(0, 1)), "window must be"),
+        (dict(window=(0, np.inf, 0, 1)), "window must be finite"),
+        (dict(dpi=0), "dpi must be an integer >= 1"),
     ]
     for kwargs, message in bad:
         with pytest.raises(InvalidProblemError, match=message):
@@ -91,8 +93,9 @@ def test_cli_refine_png(tmp_path, capsys):
     base = ["refine", su2, "--split-boundary", "1", "-c", "10", "--y-max-aspect", "2", "--quiet"]
     out, png = tmp_path / "a.vtu", tmp_path / "a.png"
     window = ["--png-window", "-0.1", "1.1", "-0.3", "0.3"]
-    assert main([*base, "-o", str(out), "--png", str(png), *window]) == 0
+    assert main([*base[:-1], "-o", str(out), "--png", str(png), *window]) == 0
     assert out.exists() and _orange_pixels(png) > 100
+    assert f"also       {png}" in capsys.readouterr().out
     refused = [
         (["-o", str(tmp_path / "b.vtu"), *window], "--png-window needs --png"),
         (["-o", str(tmp_path / "b.vtu"), "--png", str(tmp_path / "b.vtu")], "would overwrite"),
@@ -111,9 +114,31 @@ def test_cli_refine_png(tmp_path, capsys):
             "xmin < xmax",
         ),  # fmt: skip
         (["-o", str(tmp_path / "b.vtu"), "--png", str(tmp_path / "no" / "b.png")], "not exist"),
+        (["-o", str(tmp_path / "b.vtu"), "--png", str(tmp_path / "b.pdf")], "name it *.png"),
+        (
+            [
+                "-o",
+                str(tmp_path / "b.vtu"),
+                "--png",
+                str(tmp_path / "b.png"),
+                "--three",
+                "--stable",
+            ],
+            "--stable does not combine with --three",
+        ),  # fmt: skip
     ]
     for args, message in refused:
         capsys.readouterr()
         assert main([*base, *args]) != 0
         assert message in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "a.vtu"]
+
+
+def test_plot_mesh_leaves_the_matplotlib_backend_alone(tmp_path):
+    """It had switched the caller's backend to Agg (inline plots in Jupyter)."""
+    import matplotlib
+
+    before = matplotlib.get_backend()
+    plot_mesh(grid(3, 3), tmp_path / "a.png")
+    mesh_png(grid(3, 3))
+    assert matplotlib.get_backend() == before

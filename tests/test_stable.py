@@ -790,9 +790,16 @@ def test_formulate_stable_refuses_a_history_or_regions_of_another_mesh():
     cases.append((dict(history=out.history, regions=swapped), "has vertices"))
     outside = YRegions(faces + m, verts)
     cases.append((dict(history=out.history, regions=outside), "outside 0.."))
+    # A history of another mesh with as many faces (had passed, with a misleading
+    # warning about missing regions).
+    n = out.mesh.t.shape[1]
+    same_size = grid(n // 4, 4) if n % 4 == 0 else grid(n, 1)
+    assert same_size.t.shape[1] == n
+    cases.append((dict(history=out.history, regions=None), "does not describe this mesh"))
     for kwargs, message in cases:
         with pytest.raises(InvalidProblemError, match=message):
-            formulate_stable(out.mesh, split, **kwargs)
+            mesh = same_size if "does not describe" in message else out.mesh
+            formulate_stable(mesh, [0] if mesh is same_size else split, **kwargs)
 
 
 def test_a_history_with_y_children_but_no_regions_warns():
