@@ -562,9 +562,12 @@ def test_cli_run_without_a_budget_stops_at_the_default_one(tmp_path, capsys, mon
     rows = read_csv(out / "history.csv")
     assert rows[-1]["stop"] == "max_dofs"
     assert all(int(r["dofs"]) <= 300 for r in rows)
-    # Any budget of one's own replaces it.
+    # Any budget of one's own replaces it, --rounds too (the warning had been noise).
     assert main(["run", "lshape", "--out", str(out), "--rounds", "2", "--quiet"]) == 0
     assert "stopping before" not in capsys.readouterr().err
+    assert main(["run", "lshape", "--out", str(out), "--rounds", "2"]) == 0
+    captured = capsys.readouterr()
+    assert "stopping before" not in captured.err and "2 rounds" in captured.out
 
 
 def test_adapt_refuses_a_first_mesh_over_the_budget(case, tmp_path):
