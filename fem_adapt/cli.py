@@ -248,7 +248,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=4,
         type=float,
         metavar=("XMIN", "XMAX", "YMIN", "YMAX"),
-        help="the part of the plane the PNG shows (default: the whole mesh)",
+        help="the part of the plane the PNG shows (default: around the cells the last "
+        "round refined)",
     )
     refine.set_defaults(func=_cmd_refine)
     _add_run(sub, common)
@@ -731,12 +732,13 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             staged.append(stage_text(args.stats_json, json.dumps(payload, indent=2) + "\n"))
         if args.png:
             from .io import stage_bytes
-            from .plot import mesh_png, y_faces
+            from .plot import mesh_png, refined_window, y_faces
 
             picture = mesh_png(
                 refined.mesh,
                 shade=y_faces(refined),
-                window=args.png_window,
+                # By default the part that changed: a far field would shrink it to a dot.
+                window=args.png_window or refined_window(refined),
                 title=f"{Path(args.input).name} refined: {solution.n_y} y, "
                 f"{solution.n_splits} splits",
             )

@@ -18,7 +18,7 @@ import numpy as np
 
 from .errors import InvalidProblemError
 
-__all__ = ["mesh_png", "plot_mesh", "y_faces"]
+__all__ = ["mesh_png", "plot_mesh", "refined_window", "y_faces"]
 
 
 def y_faces(refined) -> np.ndarray:
@@ -34,6 +34,33 @@ def y_faces(refined) -> np.ndarray:
             f"y_faces expects a RefinedMesh (with y_region), got {type(refined).__name__}"
         )
     return np.asarray(label) >= 0
+
+
+def refined_window(refined, margin: float = 0.25) -> tuple[float, float, float, float]:
+    """A window around the cells a refinement changed, ``margin`` of its size each side.
+
+    The changed cells are those not copied from their parent (template codes 0
+    and 10); without any, the whole mesh. Clipped to the mesh's bounding box, so
+    a refinement along a small airfoil inside a large far field is shown at a
+    useful scale.
+    """
+    core = getattr(refined, "refined", refined)
+    template = getattr(core, "template", None)
+    if template is None:
+        raise InvalidProblemError(
+            f"refined_window expects a RefinedMesh, got {type(refined).__name__}"
+        )
+    p, t = core.mesh.p, core.mesh.t
+    code = np.asarray(template, dtype=np.int64) & 0xFF
+    changed = ~np.isin(code, (0, 10))
+    lo_all, hi_all = p.min(axis=1), p.max(axis=1)
+    if not changed.any():
+        return (lo_all[0], hi_all[0], lo_all[1], hi_all[1])
+    pts = p[:, t[:, changed].ravel()]
+    lo, hi = pts.min(axis=1), pts.max(axis=1)
+    pad = margin * np.maximum(hi - lo, 1e-12 * max(float((hi_all - lo_all).max()), 1.0))
+    lo, hi = np.maximum(lo - pad, lo_all), np.minimum(hi + pad, hi_all)
+    return (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
 
 
 def _window(window) -> tuple[float, float, float, float] | None:
@@ -116,7 +143,8 @@ def plot_mesh(
         # The caller's backend and a figure left open, to be shown.
         fig, ax = plt.subplots(figsize=(7, 6))
     else:
-        fig, ax = _figure()
+        x0, x1, y0, y1 = box or (p[0].min(), p[0].max(), p[1].min(), p[1].max())
+        fig, ax = _figure((x1 - x0) / max(y1 - y0, 1e-300))
     a = t.ravel()
     b = np.roll(t, -1, axis=0).ravel()
     edges = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1), axis=0)
@@ -155,11 +183,14 @@ def plot_mesh(
     return ax
 
 
-def _figure():
-    """A figure outside pyplot: no backend switch, nothing left open."""
+def _figure(aspect: float = 1.0):
+    """A figure outside pyplot (no backend switch, nothing left open), shaped for
+    a window of width / height ``aspect`` so that little of it is margin."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7, 6))
+    width = 8.0
+    height = float(np.clip(width / aspect, 2.5, 8.0)) + 0.6  # room for title and ticks
+    fig = Figure(figsize=(width, height))
     return fig, fig.subplots()
 
 
@@ -173,6 +204,10 @@ def _png(fig, dpi: int) -> bytes:
 def mesh_png(mesh, *, dpi: int = 150, **kwargs) -> bytes:
     """The PNG bytes of :func:`plot_mesh` ``(mesh, **kwargs)`` (for a caller that
     writes them with other files, all or nothing)."""
-    fig, ax = _figure()
+    p = np.asarray(mesh.p) if hasattr(mesh, "p") else None
+    box = _window(kwargs.get("window"))
+    if box is None and p is not None:
+        box = (p[0].min(), p[0].max(), p[1].min(), p[1].max())
+    fig, ax = _figure(1.0 if box is None else (box[1] - box[0]) / max(box[3] - box[2], 1e-300))
     plot_mesh(mesh, ax=ax, dpi=dpi, **kwargs)
     return _png(fig, dpi)

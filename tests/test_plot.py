@@ -11,7 +11,7 @@ from fem_adapt.cli import main
 from fem_adapt.errors import InvalidProblemError
 from fem_adapt.io import MeshWriteError
 from fem_adapt.meshes import grid
-from fem_adapt.plot import mesh_png, plot_mesh, y_faces
+from fem_adapt.plot import mesh_png, plot_mesh, refined_window, y_faces
 from fem_adapt.stable import refine_stable
 
 DATA = Path(__file__).parent / "data"
@@ -96,6 +96,12 @@ def test_cli_refine_png(tmp_path, capsys):
     assert main([*base[:-1], "-o", str(out), "--png", str(png), *window]) == 0
     assert out.exists() and _orange_pixels(png) > 100
     assert f"also       {png}" in capsys.readouterr().out
+    # Without a window the picture frames the refined cells, not the 1000-wide far field.
+    auto = tmp_path / "auto.png"
+    assert main([*base, "-o", str(tmp_path / "auto.vtu"), "--png", str(auto)]) == 0
+    assert _orange_pixels(auto) > 100
+    (tmp_path / "auto.vtu").unlink()
+    auto.unlink()
     refused = [
         (["-o", str(tmp_path / "b.vtu"), *window], "--png-window needs --png"),
         (["-o", str(tmp_path / "b.vtu"), "--png", str(tmp_path / "b.vtu")], "would overwrite"),
@@ -142,3 +148,27 @@ def test_plot_mesh_leaves_the_matplotlib_backend_alone(tmp_path):
     plot_mesh(grid(3, 3), tmp_path / "a.png")
     mesh_png(grid(3, 3))
     assert matplotlib.get_backend() == before
+
+
+def test_refined_window_frames_what_changed():
+    """The airfoil's far field is 1000 wide; its refinement hugs a chord of 1."""
+    from fem_adapt.io import read_mesh
+
+    mesh = read_mesh(DATA / "n0012_113-33.su2")
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    near = np.flatnonzero(np.hypot(mid[0] - 0.5, mid[1]) < 0.55)
+    out = refine_stable(mesh, near[:40], c=10.0)
+    x0, x1, y0, y1 = refined_window(out)
+    assert (x1 - x0) < 0.01 * np.ptp(mesh.p[0]) and x0 < x1 and y0 < y1
+    core = out.refined
+    changed = ~np.isin(np.asarray(core.template, dtype=np.int64) & 0xFF, (0, 10))
+    pts = core.mesh.p[:, core.mesh.t[:, changed].ravel()]
+    assert x0 <= pts[0].min() and pts[0].max() <= x1 and y0 <= pts[1].min() and pts[1].max() <= y1
+    # Nothing refined (every cell a copy): the whole mesh.
+    import dataclasses
+
+    copies = dataclasses.replace(core, template=np.zeros_like(core.template))
+    p = core.mesh.p
+    assert refined_window(copies) == (p[0].min(), p[0].max(), p[1].min(), p[1].max())
+    with pytest.raises(InvalidProblemError, match="RefinedMesh"):
+        refined_window(mesh)
