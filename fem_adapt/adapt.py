@@ -495,8 +495,9 @@ def adapt(
     rows: list[dict] = list(state.rows)
     if state.round >= rounds:
         raise AdaptError(
-            f"the saved run in {outdir} already completed {state.round} rounds; ask for more "
-            f"than {rounds}",
+            f"the saved run in {outdir} resumes at round {state.round} (rounds 0 to "
+            f"{state.round - 1} are complete): ask for more than {state.round} rounds, "
+            f"got {rounds}",
             round=state.round,
             stage="resume",
         )
@@ -1317,7 +1318,7 @@ def plot_convergence(rows, path, *, title: str = "", skip: int = 1, extra=None) 
                 dofs,
                 [np.nan if v is None else v for v in values],
                 style,
-                label=f"{name} (rate {rate:.3f})",
+                label=f"{name} (rate {rate:.3f})" if math.isfinite(rate) else name,
                 markersize=4,
             )
     ax.set_xlabel("DOFs")

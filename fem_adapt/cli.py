@@ -274,9 +274,12 @@ def _count(text: str) -> int:
 
 
 def _at_least_one(text: str) -> float:
-    value = _positive(text)
+    try:
+        value = _positive(text)
+    except argparse.ArgumentTypeError:
+        value = 0.0  # one message for 0, negatives, nan and words alike
     if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 1, got {text!r}")
     return value
 
 
@@ -803,6 +806,11 @@ def load_case(name: str, element: str = "Q1"):
     return make_case(element)
 
 
+def _rate_text(rate: float, form: str) -> str:
+    """The fitted rate, or nothing where too few rounds fit one (nan)."""
+    return form.format(rate) if math.isfinite(rate) else ""
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from .adapt import adapt, convergence_rate, plot_convergence
 
@@ -867,7 +875,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             ("case", f"{case.name} ({case.description})" if case.description else case.name),
             ("run", f"{args.element}, {mode}, {len(result.rows)} rounds, stop: {result.stop}"),
             ("last round", f"{last['dofs']} DOFs, {last['elements']} elements"),
-            ("estimate", f"{last['estimate']:.4g} (rate {est_rate:.3f})"),
+            ("estimate", f"{last['estimate']:.4g}" + _rate_text(est_rate, " (rate {:.3f})")),
         ]
         if last["error"] is not None:
             rel = last.get("relative_error")
@@ -876,7 +884,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                     "energy error",
                     f"{last['error']:.4g}"
                     + (f" ({100 * rel:.3g}% relative)" if rel is not None else "")
-                    + f", rate {rate:.3f}",
+                    + _rate_text(rate, ", rate {:.3f}"),
                 )
             )
         rows += [("history", str(out / "history.csv")), ("plot", str(plot))]

@@ -440,7 +440,7 @@ def test_cli_run(tmp_path, capsys):
         (["run", "lshape", "--out", "X", "--element", "Q3"], "invalid choice"),
         (["run", "lshape", "--out", "X", "--theta", "2"], "(0, 1]"),
         (["run", "lshape"], "--out"),
-        (["run", "lshape", "--out", "X", "--ratio", "0.5"], "expected a number >= 1"),
+        (["run", "lshape", "--out", "X", "--ratio", "0.5"], "expected a finite number >= 1"),
         (["run", "lshape", "--out", "X", "--uniform", "--stable"], "nothing for --stable"),
         (["run", "lshape", "--out", "X", "--uniform", "--simple"], "nothing for --simple"),
         (["run", "lshape", "--out", "X", "--y-faces", "all"], "applies to --simple"),
@@ -526,7 +526,9 @@ def test_cli_run_xdmf(tmp_path, capsys):
 
 def test_resume_with_fewer_rounds_is_an_error(case, tmp_path):
     adapt(case.problem, case.mesh, rounds=4, out=tmp_path)
-    with pytest.raises(AdaptError, match="already completed 3 rounds") as info:
+    with pytest.raises(
+        AdaptError, match=r"resumes at round 3 \(rounds 0 to 2 are complete\)"
+    ) as info:
         adapt(case.problem, case.mesh, rounds=2, out=tmp_path, resume=True)
     assert info.value.stage == "resume"
     # The same number of rounds recomputes the last (stopped) round only.
@@ -638,3 +640,12 @@ def test_cli_counts_take_whole_floats():
     for text in ("2.5", "inf", "nan", "0", "-3", "x"):
         with pytest.raises(argparse.ArgumentTypeError):
             _count(text)
+
+
+def test_cli_run_prints_no_rate_it_cannot_fit(tmp_path, capsys):
+    """One round fits no slope: the summary had printed 'rate nan'."""
+    assert main(["run", "lshape", "--out", str(tmp_path), "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "nan" not in out and "estimate" in out
+    assert main(["run", "lshape", "--out", str(tmp_path), "--rounds", "4"]) == 0
+    assert "(rate 0." in capsys.readouterr().out

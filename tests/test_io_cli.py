@@ -825,8 +825,9 @@ def test_cli_y_max_aspect_keeps_y_configurations_out_of_thin_quads(tmp_path, cap
     assert code == 0 and err == ""
     data = json.loads(stats.read_text())
     assert data["y_max_aspect"] == 2 and data["y"] > 0 and data["min_angle_deg"] > 20
-    code, _, err = run(capsys, *argv, "--y-max-aspect", "0.5")
-    assert code == 2 and "expected a number >= 1" in err
+    for bad in ("0.5", "0", "-1", "nan"):  # one message for all (it had named "> 0" for some)
+        code, _, err = run(capsys, *argv, "--y-max-aspect", bad)
+        assert code == 2 and "expected a finite number >= 1" in err
 
 
 def test_reading_a_vtu_without_cells_says_so(tmp_path):
