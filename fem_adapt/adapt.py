@@ -487,6 +487,8 @@ def adapt(
     if not resume:
         _check_initial_budget(mesh, problem, max_elements, max_dofs)
     outdir = _prepare_out(out, resume)
+    if resume and write_meshes and outdir is not None:
+        _check_resumed_format(outdir, mesh_format)
     state = _initial_state(mesh, outdir, resume, options, problem)
     if state.round > 0:
         _check_resumed_budget(state, problem, max_elements, max_dofs)
@@ -960,6 +962,19 @@ def _prepare_out(out, resume: bool) -> Path | None:
         ]:
             old.unlink(missing_ok=True)
     return outdir
+
+
+def _check_resumed_format(outdir: Path, mesh_format: str) -> None:
+    """A resumed run writes its rounds in the saved run's format: another one
+    would leave some rounds in each (round_007.vtu beside round_007.xdmf)."""
+    for other in MESH_FORMATS:
+        if other != mesh_format and any(outdir.glob(f"round_[0-9][0-9][0-9]*.{other}")):
+            raise AdaptError(
+                f"{outdir} holds the saved run's meshes as .{other}: resume with "
+                f"mesh_format={other!r} (--mesh-format {other}), not {mesh_format!r}",
+                round=0,
+                stage="resume",
+            )
 
 
 def _umask_mode() -> int:

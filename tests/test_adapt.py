@@ -649,3 +649,12 @@ def test_cli_run_prints_no_rate_it_cannot_fit(tmp_path, capsys):
     assert "nan" not in out and "estimate" in out
     assert main(["run", "lshape", "--out", str(tmp_path), "--rounds", "4"]) == 0
     assert "(rate 0." in capsys.readouterr().out
+
+
+def test_resume_keeps_the_saved_mesh_format(case, tmp_path):
+    """Another format had left round_007.vtu beside round_007.xdmf."""
+    adapt(case.problem, case.mesh, rounds=3, out=tmp_path)
+    with pytest.raises(AdaptError, match=r"as \.vtu: resume with mesh_format='vtu'") as info:
+        adapt(case.problem, case.mesh, rounds=5, out=tmp_path, resume=True, mesh_format="xdmf")
+    assert info.value.stage == "resume" and not list(tmp_path.glob("*.xdmf"))
+    assert len(adapt(case.problem, case.mesh, rounds=5, out=tmp_path, resume=True).rows) == 5
