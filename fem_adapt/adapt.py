@@ -469,8 +469,9 @@ def adapt(
             raise InvalidProblemError(
                 "mesh_format='xdmf' needs h5py: pip install 'fem-adapt[xdmf]'"
             ) from None
+    if refine is None:
+        refine = _default_refinement(uniform, y_faces)
     refine_fn = _refiner(refine, c, y_faces, uniform)
-    default = _default_refinement(uniform, y_faces)
     options = AdaptOptions(
         estimator=estimator if isinstance(estimator, str) else _name(estimator),
         marking="all" if uniform else marking,
@@ -480,7 +481,7 @@ def adapt(
         uniform=bool(uniform),
         c=float(c),
         y_faces=y_faces,
-        refine=refine if isinstance(refine, str) else _name(refine) if refine else default,
+        refine=refine if isinstance(refine, str) else _name(refine),
         validate=bool(validate),
     )
     estimate_fn = _estimator(estimator)
@@ -797,38 +798,43 @@ def _check_loop_arguments(*, rounds, ratio, theta, c, tol, max_dofs, max_element
             raise InvalidProblemError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+def _over_budget(mesh, problem, max_elements, max_dofs) -> tuple[int, str, str, Any] | None:
+    """``(n, "elements" or "DOFs", budget name, budget)`` of the first budget ``mesh``
+    exceeds, or None (DOFs only for problems that name their element)."""
+    if max_elements is not None and mesh.t.shape[1] > max_elements:
+        return mesh.t.shape[1], "elements", "max_elements", max_elements
+    element = getattr(problem, "skfem_element", None)
+    if max_dofs is not None and callable(element):
+        n = _n_dofs(element(), mesh)
+        if n > max_dofs:
+            return n, "DOFs", "max_dofs", max_dofs
+    return None
+
+
 def _check_initial_budget(mesh, problem, max_elements, max_dofs) -> None:
     """The first mesh over the budget: refused, since solving it would break the
     budget's promise (a run never solves more than it allows)."""
-    element = getattr(problem, "skfem_element", None)
-    sizes = [("elements", "max_elements", mesh.t.shape[1], max_elements)]
-    if callable(element) and max_dofs is not None:
-        sizes.append(("DOFs", "max_dofs", _n_dofs(element(), mesh), max_dofs))
-    for what, name, n, limit in sizes:
-        if limit is not None and n > limit:
-            raise InvalidProblemError(
-                f"the initial mesh has {n} {what}, over {name}={limit:g}: nothing can be "
-                "solved within the budget"
-            )
+    over = _over_budget(mesh, problem, max_elements, max_dofs)
+    if over is not None:
+        n, what, name, limit = over
+        raise InvalidProblemError(
+            f"the initial mesh has {n} {what}, over {name}={limit:g}: nothing can be "
+            "solved within the budget"
+        )
 
 
 def _check_resumed_budget(state: _State, problem, max_elements, max_dofs) -> None:
     """A saved next mesh over this run's budget: an error, not a solve past it (a
     run that is not resumed stops before solving such a mesh)."""
-    mesh = state.mesh
-    element = getattr(problem, "skfem_element", None)
-    over = [("elements", mesh.t.shape[1], max_elements)]
-    if callable(element):
-        over.append(("DOFs", _n_dofs(element(), mesh), max_dofs))
-    for what, n, limit in over:
-        if limit is not None and n > limit:
-            name = "max_elements" if what == "elements" else "max_dofs"
-            raise AdaptError(
-                f"the saved run continues with {n} {what}, over {name}={limit}: "
-                "nothing to resume within this budget",
-                round=state.round,
-                stage="resume",
-            )
+    over = _over_budget(state.mesh, problem, max_elements, max_dofs)
+    if over is not None:
+        n, what, name, limit = over
+        raise AdaptError(
+            f"the saved run continues with {n} {what}, over {name}={limit}: "
+            "nothing to resume within this budget",
+            round=state.round,
+            stage="resume",
+        )
 
 
 def _n_dofs(element, mesh: MeshQuad1) -> int:
@@ -895,9 +901,9 @@ def _default_refinement(uniform: bool, y_faces: str) -> str:
 
 
 def _refiner(refine, c: float, y_faces: str, uniform: bool = False) -> Refiner:
-    if refine is None:
-        refine = _default_refinement(uniform, y_faces)
-    elif uniform and refine == "stable":
+    """The step for ``refine`` ("simple", "stable" or a callable; None resolved by
+    the caller through :func:`_default_refinement`)."""
+    if uniform and refine == "stable":
         raise InvalidProblemError(
             "uniform=True splits every edge every round: there is nothing for the stable "
             "refinement to choose (leave refine unset)"

@@ -582,8 +582,9 @@ def _round_path(out_path: Path, k: int) -> Path:
 
 def _check_distinct_paths(
     input_path: str, out_path: Path, rounds: int, stats_json, png=None
-) -> None:
-    """No output may overwrite the input mesh or another output."""
+) -> list[tuple[str, Path]]:
+    """No output may overwrite the input mesh or another output; returns the
+    outputs as ``(option, path)``."""
     named = [("-o", out_path)]
     if rounds > 1:
         named += [(f"round {k}", _round_path(out_path, k)) for k in range(1, rounds + 1)]
@@ -597,6 +598,7 @@ def _check_distinct_paths(
         if key in seen:
             raise _UsageError(f"{what} {path} would overwrite {seen[key]}: choose another name")
         seen[key] = f"{what} {path}"
+    return named
 
 
 def _cmd_refine(args: argparse.Namespace) -> int:
@@ -622,7 +624,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             "each round: with --rounds use --split-boundary or --split-where"
         )
     out_path = Path(args.output)
-    _check_distinct_paths(args.input, out_path, args.rounds, args.stats_json, args.png)
+    outputs = _check_distinct_paths(args.input, out_path, args.rounds, args.stats_json, args.png)
     if args.png_window and not args.png:
         raise _UsageError("--png-window needs --png FILE")
     if args.png:
@@ -635,9 +637,8 @@ def _cmd_refine(args: argparse.Namespace) -> int:
         except InvalidProblemError as err:
             raise _UsageError(f"--png-window: {err}") from None
     # Where the outputs go, before a solve that may take minutes.
-    for target in (out_path, args.stats_json, args.png):
-        if target:
-            _check_target(Path(target))
+    for _, path in outputs:
+        _check_target(path)
     started = time.perf_counter()
     mesh = read_mesh(args.input)
     scheme = "three" if args.three else "simple"

@@ -76,3 +76,11 @@ class MissingRegionsWarning(UserWarning):
     Those faces are then refined like any others, so the angles they already
     lost may shrink further (the stable rules only guard regions they know of).
     """
+
+
+def _require_mesh(mesh, caller: str) -> None:
+    """``caller`` needs a mesh object with ``p`` and ``t`` (not, say, a (p, t) tuple)."""
+    if not (hasattr(mesh, "p") and hasattr(mesh, "t")):
+        raise InvalidProblemError(
+            f"{caller} expects a mesh with p and t (skfem MeshQuad1), got {type(mesh).__name__}"
+        )

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InvalidProblemError
+from .errors import InvalidProblemError, _require_mesh
 
 __all__ = ["mesh_png", "plot_mesh", "refined_window", "y_faces"]
 
@@ -116,10 +116,7 @@ def plot_mesh(
     -------
     matplotlib.axes.Axes
     """
-    if not (hasattr(mesh, "p") and hasattr(mesh, "t")):
-        raise InvalidProblemError(
-            f"plot_mesh expects a mesh with p and t (skfem MeshQuad1), got {type(mesh).__name__}"
-        )
+    _require_mesh(mesh, "plot_mesh")
     p = np.asarray(mesh.p, dtype=np.float64)
     t = np.asarray(mesh.t, dtype=np.int64)
     m = t.shape[1]
@@ -131,6 +128,7 @@ def plot_mesh(
                 f"{shade.dtype} {shade.shape}"
             )
     box = _window(window)
+    view = box or (p[0].min(), p[0].max(), p[1].min(), p[1].max())
     if isinstance(dpi, bool) or not isinstance(dpi, (int, np.integer)) or dpi < 1:
         raise InvalidProblemError(f"dpi must be an integer >= 1, got {dpi!r}")
     from matplotlib.collections import LineCollection, PolyCollection
@@ -143,8 +141,7 @@ def plot_mesh(
         # The caller's backend and a figure left open, to be shown.
         fig, ax = plt.subplots(figsize=(7, 6))
     else:
-        x0, x1, y0, y1 = box or (p[0].min(), p[0].max(), p[1].min(), p[1].max())
-        fig, ax = _figure((x1 - x0) / max(y1 - y0, 1e-300))
+        fig, ax = _figure(view)
     a = t.ravel()
     b = np.roll(t, -1, axis=0).ravel()
     edges = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1), axis=0)
@@ -167,12 +164,8 @@ def plot_mesh(
             )
         )
     ax.add_collection(LineCollection(segments, colors="k", linewidths=width))
-    if box is None:
-        ax.set_xlim(p[0].min(), p[0].max())
-        ax.set_ylim(p[1].min(), p[1].max())
-    else:
-        ax.set_xlim(box[0], box[1])
-        ax.set_ylim(box[2], box[3])
+    ax.set_xlim(view[0], view[1])
+    ax.set_ylim(view[2], view[3])
     ax.set_aspect("equal")
     if title:
         ax.set_title(title)
@@ -183,11 +176,12 @@ def plot_mesh(
     return ax
 
 
-def _figure(aspect: float = 1.0):
+def _figure(view):
     """A figure outside pyplot (no backend switch, nothing left open), shaped for
-    a window of width / height ``aspect`` so that little of it is margin."""
+    the window ``view`` (xmin, xmax, ymin, ymax) so that little of it is margin."""
     from matplotlib.figure import Figure
 
+    aspect = (view[1] - view[0]) / max(view[3] - view[2], 1e-300)
     width = 8.0
     height = float(np.clip(width / aspect, 2.5, 8.0)) + 0.6  # room for title and ticks
     fig = Figure(figsize=(width, height))
@@ -204,10 +198,9 @@ def _png(fig, dpi: int) -> bytes:
 def mesh_png(mesh, *, dpi: int = 150, **kwargs) -> bytes:
     """The PNG bytes of :func:`plot_mesh` ``(mesh, **kwargs)`` (for a caller that
     writes them with other files, all or nothing)."""
-    p = np.asarray(mesh.p) if hasattr(mesh, "p") else None
-    box = _window(kwargs.get("window"))
-    if box is None and p is not None:
-        box = (p[0].min(), p[0].max(), p[1].min(), p[1].max())
-    fig, ax = _figure(1.0 if box is None else (box[1] - box[0]) / max(box[3] - box[2], 1e-300))
+    _require_mesh(mesh, "mesh_png")
+    p = np.asarray(mesh.p)
+    view = _window(kwargs.get("window")) or (p[0].min(), p[0].max(), p[1].min(), p[1].max())
+    fig, ax = _figure(view)
     plot_mesh(mesh, ax=ax, dpi=dpi, **kwargs)
     return _png(fig, dpi)

@@ -48,6 +48,7 @@ from .errors import (
     MissingRegionsWarning,
     SolverError,
     _preview,
+    _require_mesh,
 )
 from .formulation import RefinementProblem, _index_mask, formulate, indicators
 from .milp import RowBuilder
@@ -1810,13 +1811,6 @@ def _plain_solution(topo: QuadTopology, split: np.ndarray):
     )
 
 
-def _require_mesh(mesh, caller: str) -> None:
-    if not (hasattr(mesh, "p") and hasattr(mesh, "t")):
-        raise InvalidProblemError(
-            f"{caller} expects a mesh with p and t (skfem MeshQuad1), got {type(mesh).__name__}"
-        )
-
-
 def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefinedMesh:
     """Refine with a stable solution: open regions become their parent's 2 x 2 grid.
 
@@ -1848,9 +1842,7 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     p, t = topo.p, topo.t
     m, n = topo.n_faces, topo.n_vertices
     _require_mesh(mesh, "apply_stable")
-    if not (
-        np.array_equal(getattr(mesh, "t", None), t) and np.array_equal(getattr(mesh, "p", None), p)
-    ):
+    if not (np.array_equal(mesh.t, t) and np.array_equal(mesh.p, p)):
         # The templates build on the problem's own arrays; another mesh would be
         # ignored without a word.
         raise InvalidProblemError(

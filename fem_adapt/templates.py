@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from skfem import MeshQuad1
 
-from .errors import InvalidProblemError, _preview
+from .errors import InvalidProblemError, _preview, _require_mesh
 
 if TYPE_CHECKING:
     from .solution import RefinementSolution
@@ -537,11 +537,7 @@ def _check_inputs(mesh, solution, history):
         raise InvalidProblemError(
             f"apply_refinement expects a solution (from solve), got {type(solution).__name__}"
         )
-    if not (hasattr(mesh, "p") and hasattr(mesh, "t")):
-        raise InvalidProblemError(
-            f"apply_refinement expects a mesh with p and t (skfem MeshQuad1), got "
-            f"{type(mesh).__name__}"
-        )
+    _require_mesh(mesh, "apply_refinement")
     topo = problem.topology
     p = np.asarray(mesh.p, dtype=np.float64)
     t = np.asarray(mesh.t)
