@@ -280,6 +280,36 @@ class StableProblem:
         return self.regions.n_regions
 
 
+_CHECK_CHUNK = 1 << 14
+"""Faces per block of the history check: its (2, 4, block) temporaries stay in
+cache (0.14 to 0.19 s at 5e5 faces, against 0.2 to 0.32 s in one pass)."""
+
+
+def _history_mismatch(topo: QuadTopology, history) -> tuple[np.ndarray, float]:
+    """Faces whose parametric corners, mapped through their origin quads, land more
+    than half the face's radius from their own corners, and the largest distance.
+
+    They land on them up to the small drift of vertices placed in bilinear cells;
+    a history of another mesh with as many faces lands elsewhere.
+    """
+    from .templates import _bilinear
+
+    far, worst = [], 0.0
+    for lo in range(0, topo.n_faces, _CHECK_CHUNK):
+        part = slice(lo, lo + _CHECK_CHUNK)
+        corners = topo.p[:, topo.t[:, part]]  # (2, 4, block)
+        off = _bilinear(history.origin_corners[:, :, part], *history.param[:, :, part])
+        off -= corners
+        off = np.abs(off, out=off).max(axis=(0, 1))
+        corners -= corners.mean(axis=1, keepdims=True)
+        radius = np.abs(corners, out=corners).max(axis=(0, 1))
+        bad = np.flatnonzero(off > 0.5 * radius)
+        if bad.size:
+            far.append(lo + bad)
+            worst = max(worst, float(off[bad].max()))
+    return (np.concatenate(far) if far else np.zeros(0, dtype=np.int64)), worst
+
+
 def _check_state(topo: QuadTopology, history, regions: YRegions) -> None:
     """Check that ``history`` and ``regions`` describe the mesh of ``topo``.
 
@@ -298,20 +328,11 @@ def _check_state(topo: QuadTopology, history, regions: YRegions) -> None:
             raise InvalidProblemError(
                 f"history describes {n} faces, the mesh has {m}: it belongs to another mesh"
             )
-        from .templates import _bilinear
-
-        # Each face's parametric corners, mapped through its origin quad, land on
-        # its own corners (up to the small drift of vertices placed in bilinear
-        # cells); a history of another mesh with as many faces lands elsewhere.
-        corners = topo.p[:, topo.t]  # (2, 4, M)
-        mapped = _bilinear(history.origin_corners, history.param[0], history.param[1])
-        off = np.abs(mapped - corners).max(axis=(0, 1))
-        radius = np.abs(corners - corners.mean(axis=1, keepdims=True)).max(axis=(0, 1))
-        far = np.flatnonzero(off > 0.5 * radius)
+        far, worst = _history_mismatch(topo, history)
         if far.size:
             raise InvalidProblemError(
                 f"history does not describe this mesh: the parametric corners of faces "
-                f"{_preview(far)} map to points up to {off[far].max():.3g} away from their "
+                f"{_preview(far)} map to points up to {worst:.3g} away from their "
                 "corners (it belongs to another mesh with as many faces)"
             )
     if not isinstance(regions, YRegions):
