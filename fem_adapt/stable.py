@@ -1103,6 +1103,10 @@ class _Search:
             odd[rbase[flipped] + 8] ^= True
             odd[rbase[flipped] + 9] ^= True
             x, y = ends[red, 0], ends[red, 1]
+            # Loops (X back to X) last, so that the other edges are a prefix of
+            # the graph: the matchings' weights are then a view, not a gather.
+            last = np.argsort(x == y, kind="stable")
+            red, x, y = red[last], x[last], y[last]
             swap = x == g.boundary_node
             x, y = np.where(swap, y, x), np.where(swap, x, y)
             keep = np.flatnonzero(~drop)
@@ -1143,14 +1147,17 @@ class _Search:
         in_play = (root_state == FREE) & ((lam >= 0) | (self.opening >= 0))
         self.pairs = _lagrange_pairs(problem, g, reg, in_play, edge_pos)
         self.loops = np.flatnonzero(g.u == g.v)  # an opening edge from X back to X
-        self.links = np.flatnonzero(g.u != g.v)
         # The graph without loops, which the matchings take (the same object when
-        # there are none).
-        links = self.links
+        # there are none): its edges are the first ``n_links`` of ``g``.
+        self.n_links = n_links = g.u.size - self.loops.size
+        if np.any(self.loops < n_links):  # pragma: no cover - invariant
+            raise SolverError("internal error: a loop before the last edges of the search graph")
         self.link_graph = (
             g
             if self.loops.size == 0
-            else dataclasses.replace(g, u=g.u[links], v=g.v[links], label=g.label[links])
+            else dataclasses.replace(
+                g, u=g.u[:n_links], v=g.v[:n_links], label=g.label[:n_links]
+            )
         )
         unit, exact = _cost_unit(problem)
         scale = lcm(int(unit), int(_MU_GRID))
@@ -1160,9 +1167,25 @@ class _Search:
         )
         self.scale = scale
         self.seed = None  # the first solve, from which the cache starts
+        self._last_node = None  # (state, node(state))
 
     def node(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """Weights, T, mandatory mesh edges and constant of the relaxation at ``state``."""
+        """Weights, T, mandatory mesh edges and constant of the relaxation at ``state``.
+
+        The arrays are read-only: the last state's are kept, since a Lagrangian
+        ascent asks for one state's again and again (each a copy of the whole
+        graph's weights otherwise).
+        """
+        last = self._last_node
+        if last is not None and np.array_equal(last[0], state):
+            return last[1]
+        out = self._node(state)
+        for a in out[:3]:
+            a.flags.writeable = False
+        self._last_node = (state.copy(), out)
+        return out
+
+    def _node(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         problem, g = self.problem, self.g
         fixed = self.root_state != FREE
         if np.any(state[fixed] != self.root_state[fixed]):  # pragma: no cover - invariant
@@ -1186,9 +1209,8 @@ class _Search:
             ends = np.concatenate([g.u[e], g.v[e]])
             odd ^= np.bincount(ends, minlength=g.n_nodes) % 2 == 1
             odd[g.boundary_node] = False
-        mandatory = problem.base.mandatory
+        mandatory = problem.base.mandatory.copy()
         if (state == OPEN).any():  # the root's opened regions too
-            mandatory = mandatory.copy()
             mandatory[problem.region_edges[state == OPEN][:, [LONG1, LONG2]].ravel()] = True
         active = state != FROZEN
         cost = problem.region_cost
@@ -1208,8 +1230,7 @@ class _Search:
         """
         # A loop changes no parity: it belongs in the T-join exactly when it pays.
         loops = self.loops[weight[self.loops] < 0]
-        links = self.links
-        w = weight if self.loops.size == 0 else weight[links]
+        w = weight[: self.n_links]
         g = self.link_graph
         started = self.seed is not None or self.session is not None
         first = not started and np.all(w > 0) and np.all(np.isfinite(w))
@@ -1227,29 +1248,30 @@ class _Search:
             except WholeGraph:
                 pass
             else:
-                in_join = np.zeros(links.size, dtype=bool)
+                in_join = np.zeros(self.n_links, dtype=bool)
                 in_join[used] = True
                 self.seed = (w.copy(), odd.copy(), in_join)
-                return used if self.loops.size == 0 else np.concatenate([links[used], loops])
+                return np.concatenate([used, loops])
         if self.use_session and (first or started or np.any(w == 0)):
             # Later solves, a dense first one, or zero weights (min_tjoin would
             # round them up): one matching solver per large component, re-solving
             # only what changed since the last solve.
             if self.session is None:
                 self.session = TJoinCache(
-                    dataclasses.replace(self.link_graph, weight=self.g.weight[links]), self.scale
+                    dataclasses.replace(self.link_graph, weight=self.g.weight[: self.n_links]),
+                    self.scale,
                 )
                 if self.seed is not None:
                     self.session.seed(*self.seed)
             try:
                 used = np.flatnonzero(self.session.solve(w, odd, near=near))
-                return np.concatenate([links[used], loops])
+                return np.concatenate([used, loops])
             except ValueError:
                 self.use_session = False  # weights off the session's grid: solve afresh
         in_join = fresh_tjoin(g, w, odd, self.backend)
         if self.seed is None:
             self.seed = (w.copy(), odd.copy(), in_join.copy())
-        return np.concatenate([links[in_join], loops])
+        return np.concatenate([np.flatnonzero(in_join), loops])
 
 
 def _relaxation(
@@ -1304,9 +1326,9 @@ def _relaxation(
         inner = split[problem.region_edges[:, _INNER_SLOTS]].any(axis=1)
         touched = (inner | x) & ~opened
         if ids is not None:
-            in_join = np.zeros(g.u.size)
-            in_join[used] = 1.0
-            s = in_join[edges] - opened[ids // _PAIRS]
+            in_join = np.zeros(g.u.size, dtype=bool)
+            in_join[used] = True
+            s = in_join[edges].astype(float) - opened[ids // _PAIRS]
             subgradient[ids] = s
             slack = np.bincount(ids // _PAIRS, weights=-mu[ids] * s, minlength=r)
     exact = near is None or search.session is None or not search.session.stale.any()

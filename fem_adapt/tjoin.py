@@ -1075,7 +1075,10 @@ class TJoinCache:
         self.sessions.update(built)
         self.stale[ids] = self.stale[empty] = False
         self.stale[nearby] = True
-        self.weight = weight.copy()
+        if self.weight is None:
+            self.weight = weight.copy()
+        else:  # into the same buffer: a fresh one per solve costs its page faults again
+            np.copyto(self.weight, weight)
         self.odd = odd
         self.solves += 1
         return self.used.copy()

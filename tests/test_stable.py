@@ -285,11 +285,7 @@ def test_tjoin_session_and_cache_equal_fresh_tjoins(kind):
 
     problem = _circle_front_problem(12, 1.0, 3)
     search = _Search(problem, _propagate(problem, problem.state), "auto")
-    g = search.g
-    links = search.links
-    g = dataclasses.replace(
-        g, u=g.u[links], v=g.v[links], weight=g.weight[links], label=g.label[links]
-    )
+    g = dataclasses.replace(search.link_graph, weight=search.g.weight[: search.n_links])
     solver = TJoinSession(g, 4) if kind == "session" else TJoinCache(g, 4)
     if kind == "cache":
         assert solver.n_comp > 10  # the instance really has many components
