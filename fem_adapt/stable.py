@@ -1155,9 +1155,7 @@ class _Search:
         self.link_graph = (
             g
             if self.loops.size == 0
-            else dataclasses.replace(
-                g, u=g.u[:n_links], v=g.v[:n_links], label=g.label[:n_links]
-            )
+            else dataclasses.replace(g, u=g.u[:n_links], v=g.v[:n_links], label=g.label[:n_links])
         )
         unit, exact = _cost_unit(problem)
         scale = lcm(int(unit), int(_MU_GRID))
