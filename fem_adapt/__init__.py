@@ -9,6 +9,7 @@ Pipeline, one pure function per stage::
 """
 
 from .errors import (
+    EstimatorWarning,
     FemAdaptError,
     InfeasibleRefinementError,
     InvalidMeshError,
@@ -34,6 +35,7 @@ __all__ = [
     "InvalidProblemError",
     "MeshReadError",
     "SolverError",
+    "EstimatorWarning",
     "MissingRegionsWarning",
     "RefinementProblem",
     "RefinementSolution",

@@ -36,6 +36,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -44,7 +45,7 @@ from typing import Any
 import numpy as np
 from skfem import MeshQuad1
 
-from .errors import FemAdaptError, InvalidProblemError
+from .errors import EstimatorWarning, FemAdaptError, InvalidProblemError
 from .estimate import ESTIMATORS, Indicators
 from .formulation import formulate
 from .mark import Marking, mark
@@ -283,9 +284,10 @@ def simple_refiner(
         parameter space, and no face ever gets a y-configuration inside an
         earlier one or in a flat rectangle. ``"all"`` is the plain formulation;
         repeated over rounds it nests y-configurations and the minimum angle
-        decays towards zero (on the L-shape: below 1 degree after 15 rounds,
-        with the estimator's efficiency degrading from 3 to 12 and the Q1 rate
-        falling to 0.4). The stable formulation is meant to replace this rule.
+        decays towards zero (on the L-shape, to 2.9e4 DOFs in 13 rounds: 1.25
+        degrees, the estimator's efficiency creeping from 2.7 to 3.7, and a Q1
+        rate of 0.46 over the later rounds). The stable formulation is meant to
+        replace this rule.
     """
     if y_faces not in ("square", "all"):
         raise InvalidProblemError(f"y_faces must be 'square' or 'all', got {y_faces!r}")
@@ -485,6 +487,14 @@ def adapt(
         validate=bool(validate),
     )
     estimate_fn = _estimator(estimator)
+    if tol is not None and estimator in ("kelly", "zz") and getattr(problem, "element", "") == "Q2":
+        warnings.warn(
+            f"tol={tol:g} is compared against the {estimator!r} estimate, which underestimates "
+            "Q2 errors more the finer the mesh (effectivity 0.3 to 0.04 for ZZ on 4 x 4 to "
+            "32 x 32 grids): the run may stop early; estimator='residual' is reliable for Q2",
+            EstimatorWarning,
+            stacklevel=2,
+        )
     if not resume:
         _check_initial_budget(mesh, problem, max_elements, max_dofs)
     outdir = _prepare_out(out, resume)

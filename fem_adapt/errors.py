@@ -78,6 +78,14 @@ class MissingRegionsWarning(UserWarning):
     """
 
 
+class EstimatorWarning(UserWarning):
+    """A stopping tolerance compared against an estimator that underestimates the error.
+
+    Kelly and ZZ indicators of Q2 solutions lose efficiency as the mesh is
+    refined (:mod:`fem_adapt.estimate`), so ``tol`` would stop too early.
+    """
+
+
 def _require_mesh(mesh, caller: str) -> None:
     """``caller`` needs a mesh object with ``p`` and ``t`` (not, say, a (p, t) tuple)."""
     if not (hasattr(mesh, "p") and hasattr(mesh, "t")):

@@ -9,20 +9,31 @@ error lives.
 Estimators
 ----------
 ``residual``
-    ``eta_K^2 = h_min^2 / p^2 ||f + div flux(u_h)||_K^2
-    + sum_E c_E |K| / |E| / p ||[flux(u_h) . n]||_E^2``: element residuals plus
-    flux jumps (``c_E = 1/2`` on interior edges, each shared by two elements,
-    ``1`` on Neumann edges where the jump is ``g - flux . n``), as scikit-fem's
-    example 22 does for triangles, with the anisotropic length scales of
-    Kunert: ``h_min`` the cell's smaller width and ``|K| / |E|`` its thickness
-    across ``E`` (both ``h`` on a square cell, as in the isotropic estimator).
-    Element residuals need second derivatives of ``u_h``: :func:`hessian`
-    computes them exactly for bilinear (non-affine) cells.
+    ``eta_K^2 = h_min^2 / (p^2 w_K) ||f + div flux(u_h)||_K^2
+    + sum_E c_E |K| / |E| / (p w_E) ||[flux(u_h) . n]||_E^2``: element residuals
+    plus flux jumps (``c_E = 1/2`` on interior edges, each shared by two
+    elements, ``1`` on boundary edges with a prescribed flux, where the jump is
+    ``g - flux . n``: Neumann data, and zero on free boundaries), as
+    scikit-fem's example 22 does for triangles, with the anisotropic length
+    scales of Kunert: ``h_min`` the cell's thickness (area over its larger
+    width) and ``|K| / |E|`` its thickness across ``E`` (both ``h`` on a square
+    cell, as in the isotropic estimator). ``w`` is the problem's energy weight
+    (``kappa``, or ``E`` for elasticity; ``w_E`` the larger of an edge's two),
+    so that the estimate measures the energy norm of the error however the
+    coefficient jumps. Element residuals need second derivatives of ``u_h``:
+    :func:`hessian` computes them exactly for bilinear (non-affine) cells.
 ``kelly``
     The jump terms only.
 ``zz``
-    Zienkiewicz-Zhu: ``eta_K = ||G - flux(u_h)||_K`` with ``G`` the flux recovered
-    by area weighted nodal averaging in the solution's own Lagrange space.
+    Zienkiewicz-Zhu: ``eta_K^2 = ||G - flux(u_h)||_K^2 / w_K`` with ``G`` the flux
+    recovered by area weighted nodal averaging in the solution's own Lagrange
+    space.
+
+``kelly`` and ``zz`` are indicators for Q2 rather than estimates: the leading
+Q2 gradient error is symmetric across each cell, so nodal averaging and edge
+jumps cancel much of it, and their effectivity falls with ``h`` (ZZ: 0.27 to
+0.04 from 4 x 4 to 32 x 32 grids on a smooth solution). For a Q2 estimate, and
+for stopping on a tolerance, use ``residual`` (about 4 there).
 
 Directions
 ----------
@@ -38,8 +49,9 @@ direction ``d`` means halving the cell along it: split local edges ``d`` and
 
 The estimators read the PDE from ``solution.problem`` through the methods
 ``flux(mesh, tind, grad)``, ``residual(mesh, tind, x, grad, hess)`` and
-``neumann(mesh)`` (see :class:`solvers.base.FEProblem`); all loops run over
-local DOFs or quadrature points, never over elements or edges.
+``neumann(mesh)``, and, when present, ``flux_boundary(mesh)`` and
+``energy_weight(mesh)`` (see :class:`solvers.base.FEProblem`); all loops run
+over local DOFs or quadrature points, never over elements or edges.
 """
 
 from __future__ import annotations
@@ -57,6 +69,7 @@ __all__ = [
     "ESTIMATORS",
     "Indicators",
     "edge_flux",
+    "energy_weight",
     "estimate",
     "hessian",
     "kelly_estimator",
@@ -385,9 +398,33 @@ def _edge_order(basis) -> int:
     return 3 if _scalar_name(basis.elem) == "Q1" else 4
 
 
+def _flux_boundary(problem, mesh) -> list[tuple[np.ndarray, Callable, np.ndarray | None]]:
+    """``problem.flux_boundary(mesh)``, or its Neumann parts for a problem without it."""
+    if callable(getattr(problem, "flux_boundary", None)):
+        return list(problem.flux_boundary(mesh))
+    return [(facets, g, None) for facets, g in problem.neumann(mesh)]
+
+
+def energy_weight(solution) -> np.ndarray:
+    """The problem's ``energy_weight(mesh)`` ``(M,)`` (1 without one), checked positive."""
+    problem = _problem(solution)
+    mesh = solution.basis.mesh
+    m = mesh.t.shape[1]
+    if not callable(getattr(problem, "energy_weight", None)):
+        return np.ones(m)
+    w = np.asarray(problem.energy_weight(mesh), dtype=np.float64)
+    if w.shape != (m,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+        raise InvalidProblemError(
+            f"{type(problem).__name__}.energy_weight must give ({m},) positive finite values, "
+            f"got shape {w.shape}" + (f", min {w.min():g}" if w.size else "")
+        )
+    return w
+
+
 def _facet_integrals(solution) -> tuple[np.ndarray, np.ndarray]:
     """Per facet ``(E,)``: ``||[flux . n]||_E^2`` on interior edges, ``||g - flux . n||_E^2``
-    on Neumann edges (zero elsewhere), and whether the facet is a Neumann edge."""
+    on edges with a prescribed flux (Neumann data or a free boundary; zero on Dirichlet
+    edges), and whether the facet is such a boundary edge."""
     problem = _problem(solution)
     basis, u = solution.basis, solution.u
     mesh = basis.mesh
@@ -401,7 +438,7 @@ def _facet_integrals(solution) -> tuple[np.ndarray, np.ndarray]:
         normal = np.broadcast_to(sides[0].normal[:, :, None], sides[0].x.shape)
         jump = _normal_component(fluxes[0] - fluxes[1], normal)
         values[interior] = np.sum(_sq(jump) * sides[0].dx, axis=1)
-    for facets, g in problem.neumann(mesh):
+    for facets, g, mask in _flux_boundary(problem, mesh):
         facets = np.asarray(facets, dtype=np.int64)
         if len(facets) == 0:
             continue
@@ -409,9 +446,21 @@ def _facet_integrals(solution) -> tuple[np.ndarray, np.ndarray]:
         flux = problem.flux(mesh, tr.tind, tr.grad)
         normal = np.broadcast_to(tr.normal[:, :, None], tr.x.shape)
         r = g(tr.x) - _normal_component(flux, normal)
+        if mask is not None:  # only the prescribed components (a roller holds the other)
+            r = r * np.asarray(mask, dtype=bool)[..., None]
         values[facets] += np.sum(_sq(r) * tr.dx, axis=1)
         neumann[facets] = True
     return values, neumann
+
+
+def _edge_weight(mesh, weight: np.ndarray) -> np.ndarray:
+    """Per facet: the larger energy weight of its two cells (its cell's on the boundary).
+
+    The larger one keeps the jump term robust across coefficient jumps
+    (Bernardi and Verfuerth).
+    """
+    f0, f1 = mesh.f2t
+    return np.where(f1 >= 0, np.maximum(weight[f0], weight[np.maximum(f1, 0)]), weight[f0])
 
 
 def _cell_sizes(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -433,6 +482,7 @@ def _jump_terms(solution, degree: int) -> np.ndarray:
     """
     mesh = solution.basis.mesh
     values, neumann = _facet_integrals(solution)
+    values = values / _edge_weight(mesh, energy_weight(solution))
     lengths, area, _ = _cell_sizes(mesh)
     factor = np.where(neumann, 1.0, 0.5)[mesh.t2f]  # interior edges are shared by two
     w = factor * values[mesh.t2f] * area / lengths / degree  # (4, M)
@@ -441,10 +491,12 @@ def _jump_terms(solution, degree: int) -> np.ndarray:
 
 
 def _residual_terms(solution, degree: int) -> np.ndarray:
-    """``h_min^2 / p^2 ||f + div flux||_K^2`` per cell, ``(M,)``.
+    """``h_min^2 / (p^2 w_K) ||f + div flux||_K^2`` per cell, ``(M,)``.
 
-    ``h_min`` (the smaller mean width) is again the anisotropic scaling: the
-    residual of a flat cell is bounded by its thickness, not its length.
+    ``h_min`` (the cell's thickness, its area over its larger mean width) is
+    again the anisotropic scaling: the residual of a flat cell is bounded by its
+    thickness, not its length, and a sheared cell is thin though both its
+    widths are long.
     """
     problem = _problem(solution)
     basis, u = solution.basis, solution.u
@@ -454,8 +506,9 @@ def _residual_terms(solution, degree: int) -> np.ndarray:
     x = np.asarray(basis.global_coordinates())
     r = problem.residual(mesh, tind, x, field.grad, hessian(basis, u))
     r2 = np.sum(_sq(np.asarray(r)) * basis.dx, axis=1)
-    _, _, widths = _cell_sizes(mesh)
-    return widths.min(axis=0) ** 2 / degree**2 * r2
+    _, area, widths = _cell_sizes(mesh)
+    thickness = area / widths.max(axis=0)
+    return thickness**2 / degree**2 * r2 / energy_weight(solution)
 
 
 def _split_like(term: np.ndarray, parts: np.ndarray) -> np.ndarray:
@@ -561,7 +614,7 @@ def zz_estimator(solution) -> Indicators:
     flux = problem.flux(mesh, tind, basis.interpolate(u).grad)
     g = np.stack([np.asarray(scalar.interpolate(r)) for r in recovered]).reshape(flux.shape)
     e = g - flux
-    dx = basis.dx
+    dx = basis.dx / energy_weight(solution)[:, None]  # the flux error's energy
     eta2 = np.sum(_sq(e) * dx, axis=1)
     jac, _, _ = _bilinear_geometry(mesh.p, mesh.t, basis.X)
     parts = []

@@ -148,7 +148,8 @@ def element_edges(
         required when ``anisotropic``.
     anisotropic : bool
         Refine a marked element across direction ``d`` only (local edges ``d`` and
-        ``d + 2``) when ``directional[d] >= ratio * directional[1 - d]``; else, or
+        ``d + 2``) when ``directional[d] >= ratio * directional[1 - d]`` (and not
+        the other way round, as equal parts would with ``ratio=1``); else, or
         when False, split all four edges.
     ratio : float
         Anisotropy threshold, ``>= 1``.
@@ -180,8 +181,11 @@ def element_edges(
             )
         if ratio < 1:
             raise InvalidProblemError(f"ratio must be >= 1, got {ratio}")
-        direction[elements & (d[0] >= ratio * d[1]) & (d[0] > 0)] = 0
-        direction[elements & (d[1] >= ratio * d[0]) & (d[1] > 0)] = 1
+        along0 = (d[0] >= ratio * d[1]) & (d[0] > 0)
+        along1 = (d[1] >= ratio * d[0]) & (d[1] > 0)
+        # Both hold only for ratio 1 and equal parts: no direction dominates.
+        direction[elements & along0 & ~along1] = 0
+        direction[elements & along1 & ~along0] = 1
     # Local edge k is split when the element is marked in both directions, or in
     # direction k mod 2 (edges k and k + 2 run along direction k mod 2).
     k = np.arange(4)[:, None]

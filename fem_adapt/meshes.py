@@ -19,7 +19,11 @@ def grid(nx: int, ny: int, *, size: tuple[float, float] = (1.0, 1.0)) -> MeshQua
 def jittered_grid(nx: int, ny: int, *, amount: float = 0.25, seed: int = 0) -> MeshQuad1:
     """Grid of the unit square with interior vertices moved by up to ``amount`` cell widths.
 
-    ``amount < 0.5`` keeps every cell convex.
+    Cells stay convex for ``amount < 0.25``: every corner's cross product is at
+    least ``(1 - 4 amount) h_x h_y``, since each edge vector moves by at most
+    ``2 amount`` cell widths per coordinate (at 0.25, the default, with
+    probability one). Larger amounts may fold cells (at 0.4, about every other
+    8 x 8 grid has a non-convex cell).
     """
     m = grid(nx, ny)
     rng = np.random.default_rng(seed)

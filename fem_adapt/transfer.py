@@ -231,6 +231,27 @@ def _relocate(mesh_old, cell, xi, target, candidates) -> None:
         out = np.flatnonzero(_outside(xi))
 
 
+def _on_parent_map(mesh_old, mesh_new, parent: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """(M',) bool: each child's corners are its parent's map of its template corners.
+
+    A nested template's child is then the parent map composed with an
+    axis-parallel affine map, and its space lies in the parent's. Vertices placed
+    through a non-affine ORIGINAL cell (a later round's split of a y-child) sit
+    off the parent's map: the child's template is nested, its space is not.
+    """
+    out = np.empty(parent.size, dtype=bool)
+    for lo in range(0, parent.size, _CHUNK):
+        part = slice(lo, lo + _CHUNK)
+        corners = mesh_old.p[:, mesh_old.t[:, parent[part]]]  # (2, 4, n)
+        a, b = local[0, :, part], local[1, :, part]  # (4, n)
+        w = _bilinear_weights(a, b)
+        mapped = sum(corners[:, j, None, :] * w[j][None] for j in range(4))  # (2, 4, n)
+        actual = mesh_new.p[:, mesh_new.t[:, part]]
+        size = np.abs(corners - corners.mean(axis=1, keepdims=True)).max(axis=(0, 1))
+        out[part] = np.abs(mapped - actual).max(axis=(0, 1)) <= 1e-9 * size
+    return out
+
+
 def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> TransferPlan:
     """Build the transfer from ``basis_old`` (on the input mesh) to the refined mesh.
 
@@ -355,5 +376,6 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     table = np.zeros(256, dtype=bool)
     table[list(NESTED_TEMPLATES)] = True
     nested = table[np.asarray(refined.template, dtype=np.int64) & 0xFF]
+    nested &= _on_parent_map(mesh_old, mesh_new, parent, local)
     nested.setflags(write=False)
     return TransferPlan(matrix=matrix, n_components=dim, nested=nested)

@@ -134,6 +134,21 @@ class FEProblem(Protocol):
     def neumann(self, mesh: MeshQuad1) -> list[tuple[np.ndarray, Callable]]:
         """Neumann parts of the boundary as ``(facets, g)``, ``g(x) -> flux . n`` data."""
 
+    # Optional, read by the estimators when present:
+    #
+    # def flux_boundary(self, mesh) -> list[tuple[np.ndarray, Callable, np.ndarray | None]]:
+    #     Every part of the boundary where ``flux . n`` is prescribed: the Neumann
+    #     data and the free (natural, zero flux) boundary, as ``(facets, g, mask)``
+    #     with ``mask`` None (every component) or a ``(k, len(facets))`` bool
+    #     array of the prescribed components (a roller prescribes one). Without
+    #     it the estimators take ``neumann`` and treat the rest as Dirichlet.
+    #
+    # def energy_weight(self, mesh) -> np.ndarray:
+    #     ``(M,)`` positive: the coefficient by which a squared flux divided gives
+    #     energy (``kappa`` for diffusion, ``E`` for elasticity). The estimators
+    #     divide by it, so that they measure the energy norm whatever the
+    #     coefficient's jumps or units. Without it, 1.
+
     def error(self, solution: FESolution) -> float | None:
         """Energy error against the exact solution, or None when it is unknown."""
 
@@ -219,6 +234,16 @@ def boundary_facets(mesh: MeshQuad1, names, what: str) -> np.ndarray:
     if not parts:
         return np.zeros(0, dtype=np.int64)
     return np.unique(np.concatenate(parts))
+
+
+def zero_flux(x: np.ndarray) -> np.ndarray:
+    """The data of a free boundary, scalar: ``flux . n = 0`` at points ``x`` ``(2, n, q)``."""
+    return np.zeros(x.shape[1:])
+
+
+def zero_traction(x: np.ndarray) -> np.ndarray:
+    """The data of a free boundary, vector: ``sigma n = 0`` at points ``x`` ``(2, n, q)``."""
+    return np.zeros(x.shape)
 
 
 def evaluate_data(g, x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

@@ -30,6 +30,7 @@ from .base import (
     evaluate_data,
     lagrange_element,
     solve_condensed,
+    zero_traction,
 )
 
 __all__ = ["Elasticity", "lame"]
@@ -144,21 +145,50 @@ class Elasticity:
             info={"dofs": int(basis.N), "fixed_dofs": int(len(fixed))},
         )
 
+    def _support_values(self, name: str, spec: Support) -> tuple:
+        """``(gx, gy)`` of a support, None for a free component."""
+        if isinstance(spec, str):
+            values = {"fixed": (0.0, 0.0), "x": (0.0, None), "y": (None, 0.0)}.get(spec)
+            if values is None:
+                raise InvalidProblemError(
+                    f"supports[{name!r}] must be 'fixed', 'x', 'y' or (gx, gy), got {spec!r}"
+                )
+            return values
+        values = tuple(spec)
+        if len(values) != 2:
+            raise InvalidProblemError(f"supports[{name!r}] must have two entries")
+        return values
+
+    def flux_boundary(self, mesh: MeshQuad1) -> list[tuple[np.ndarray, Callable, np.ndarray]]:
+        """Where ``sigma n`` is prescribed: the tractions, and zero wherever no support
+        holds a component (free edges, and the free component of a roller)."""
+        fixed = np.zeros((2, mesh.facets.shape[1]), dtype=bool)
+        for name, spec in self.supports.items():
+            facets = boundary_facets(mesh, (name,), "supports")
+            for c, g in enumerate(self._support_values(name, spec)):
+                fixed[c, facets] |= g is not None
+        parts = []
+        loaded = np.zeros(mesh.facets.shape[1], dtype=bool)
+        for facets, g in self.neumann(mesh):
+            loaded[facets] = True
+            parts.append((facets, g, ~fixed[:, facets]))
+        boundary = np.zeros(mesh.facets.shape[1], dtype=bool)
+        boundary[boundary_facets(mesh, None, "boundary")] = True
+        free = np.flatnonzero(boundary & ~loaded & ~fixed.all(axis=0))
+        if free.size:
+            parts.append((free, zero_traction, ~fixed[:, free]))
+        return parts
+
+    def energy_weight(self, mesh: MeshQuad1) -> np.ndarray:
+        """Young's modulus per element: ``|sigma(e)|^2 / E`` scales like the energy density."""
+        return element_coefficient(mesh, self.E, "E")
+
     def _supports(self, mesh: MeshQuad1, basis: CellBasis, u: np.ndarray) -> np.ndarray:
         """Fixed DOFs of all supports; writes their prescribed values into ``u``."""
         fixed = []
         for name, spec in self.supports.items():
             facets = boundary_facets(mesh, (name,), "supports")
-            if isinstance(spec, str):
-                values = {"fixed": (0.0, 0.0), "x": (0.0, None), "y": (None, 0.0)}.get(spec)
-                if values is None:
-                    raise InvalidProblemError(
-                        f"supports[{name!r}] must be 'fixed', 'x', 'y' or (gx, gy), got {spec!r}"
-                    )
-            else:
-                values = tuple(spec)
-                if len(values) != 2:
-                    raise InvalidProblemError(f"supports[{name!r}] must have two entries")
+            values = self._support_values(name, spec)
             dofs = basis.get_dofs(facets)
             for c, g in enumerate(values):
                 if g is None:

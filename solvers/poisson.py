@@ -28,6 +28,7 @@ from .base import (
     evaluate_data,
     lagrange_element,
     solve_condensed,
+    zero_flux,
 )
 
 __all__ = ["Poisson"]
@@ -100,6 +101,21 @@ class Poisson:
             facets = boundary_facets(mesh, (name,), "neumann_data")
             out.append((facets, lambda x, g=g: evaluate_data(g, x, x.shape[1:])))
         return out
+
+    def flux_boundary(self, mesh: MeshQuad1) -> list[tuple[np.ndarray, Callable, None]]:
+        """The Neumann data, and zero flux where ``dirichlet_on`` leaves a boundary free."""
+        parts = [(facets, g, None) for facets, g in self.neumann(mesh)]
+        if self.dirichlet_on is not None:
+            listed = [boundary_facets(mesh, self.dirichlet_on, "dirichlet_on")]
+            listed += [facets for facets, _, _ in parts]
+            free = np.setdiff1d(boundary_facets(mesh, None, "boundary"), np.concatenate(listed))
+            if free.size:
+                parts.append((free, zero_flux, None))
+        return parts
+
+    def energy_weight(self, mesh: MeshQuad1) -> np.ndarray:
+        """``kappa`` per element: ``|kappa grad e|^2 / kappa`` is the energy density."""
+        return self.coefficient(mesh)
 
     def solve(self, mesh: MeshQuad1) -> FESolution:
         with Timer() as timer:

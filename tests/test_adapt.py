@@ -658,3 +658,19 @@ def test_resume_keeps_the_saved_mesh_format(case, tmp_path):
         adapt(case.problem, case.mesh, rounds=5, out=tmp_path, resume=True, mesh_format="xdmf")
     assert info.value.stage == "resume" and not list(tmp_path.glob("*.xdmf"))
     assert len(adapt(case.problem, case.mesh, rounds=5, out=tmp_path, resume=True).rows) == 5
+
+
+def test_a_tolerance_on_q2_kelly_or_zz_warns():
+    import warnings
+
+    from fem_adapt import EstimatorWarning
+
+    case = make_case("Q2")
+    for estimator in ("zz", "kelly"):
+        with pytest.warns(EstimatorWarning, match=f"'{estimator}' estimate.*residual"):
+            adapt(case.problem, case.mesh, rounds=1, estimator=estimator, tol=1e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", EstimatorWarning)
+        adapt(case.problem, case.mesh, rounds=1, estimator="residual", tol=1e-3)
+        adapt(case.problem, case.mesh, rounds=1, estimator="zz")  # no tolerance to mislead
+        adapt(make_case("Q1").problem, case.mesh, rounds=1, estimator="zz", tol=1e-3)

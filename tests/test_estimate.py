@@ -226,3 +226,130 @@ def test_estimators_refuse_a_field_of_the_wrong_length(estimator):
         bad = dataclasses.replace(solution, u=u)
         with pytest.raises(InvalidProblemError, match=r"solution.u has shape .* expected \(25,\)"):
             estimator(bad)
+
+
+def _energy_error_by_cell(solution, exact_grad, kappa) -> np.ndarray:
+    """``int_K kappa |grad(u - u_h)|^2`` per cell, by a fine quadrature."""
+    fine = CellBasis(solution.mesh, solution.basis.elem, intorder=8)
+    x = np.asarray(fine.global_coordinates())
+    diff = exact_grad(*x) - fine.interpolate(solution.u).grad
+    return np.sum(kappa[:, None] * np.sum(diff**2, axis=0) * fine.dx, axis=1)
+
+
+@pytest.mark.parametrize("method", sorted(ESTIMATORS))
+def test_estimators_measure_energy_across_a_coefficient_jump(method):
+    """kappa = 1 | 100: the same effectivity on both sides. Unweighted, the residual
+    estimator had been 10 times less efficient on the stiff side (|kappa grad e|, not
+    kappa^(1/2) |grad e|), and Doerfler marking had put half its cells there where the
+    true error has almost none."""
+    kappa = lambda x, y: np.where(x < 0.5, 1.0, 100.0)  # noqa: E731
+    w = lambda x, y: np.sin(2 * np.pi * x) * np.sin(np.pi * y)  # noqa: E731
+
+    def exact_grad(x, y):  # u = w / kappa: continuous, and so is kappa du/dx
+        g = np.stack(
+            [
+                2 * np.pi * np.cos(2 * np.pi * x) * np.sin(np.pi * y),
+                np.pi * np.sin(2 * np.pi * x) * np.cos(np.pi * y),
+            ]
+        )
+        return g / kappa(x, y)
+
+    mesh = grid(16, 16)
+    problem = Poisson(kappa=kappa, source=lambda x, y: 5 * np.pi**2 * w(x, y), dirichlet=0.0)
+    s = problem.solve(mesh)
+    err2 = _energy_error_by_cell(s, exact_grad, problem.coefficient(mesh))
+    eta2 = estimate(s, method).eta ** 2
+    left = mesh.p[0, mesh.t].mean(axis=0) < 0.5
+    eff = [np.sqrt(eta2[side].sum() / err2[side].sum()) for side in (left, ~left)]
+    assert 0.6 < eff[1] / eff[0] < 1.6, eff
+
+
+def test_the_stiff_side_of_an_elastic_body_is_not_overweighted():
+    """Elasticity divides by E: scaling E scales the estimate like the energy norm."""
+    mesh = grid(6, 6).with_boundaries(
+        {"left": lambda x: np.isclose(x[0], 0.0), "right": lambda x: np.isclose(x[0], 1.0)}
+    )
+    etas = []
+    for e in (1.0, 200.0):
+        problem = Elasticity(E=e, supports={"left": "fixed"}, traction={"right": (0.0, -1.0)})
+        s = problem.solve(mesh)
+        etas.append(estimate(s, "residual").estimate)
+    # u ~ 1 / E, so the energy norm sqrt(u . f) ~ 1 / sqrt(E).
+    np.testing.assert_allclose(etas[1], etas[0] / np.sqrt(200.0), rtol=1e-9)
+
+
+def test_free_boundaries_enter_the_estimate():
+    """A boundary with no data is natural (zero flux, zero traction) and its residual
+    counts, as if it were listed with zero data; it had been left out."""
+    sides = {
+        "left": lambda x: np.isclose(x[0], 0.0),
+        "right": lambda x: np.isclose(x[0], 1.0),
+        "bottom": lambda x: np.isclose(x[1], 0.0),
+        "top": lambda x: np.isclose(x[1], 1.0),
+    }
+    mesh = grid(6, 6).with_boundaries(sides)
+    u = lambda x, y: np.cos(np.pi * x) * np.sin(np.pi * y)  # noqa: E731
+    f = lambda x, y: 2 * np.pi**2 * u(x, y)  # noqa: E731
+    implicit = Poisson(source=f, dirichlet=0.0, dirichlet_on=("bottom", "top"))
+    explicit = Poisson(
+        source=f,
+        dirichlet=0.0,
+        dirichlet_on=("bottom", "top"),
+        neumann_data={"left": 0.0, "right": 0.0},
+    )
+    a, b = implicit.solve(mesh), explicit.solve(mesh)
+    np.testing.assert_allclose(a.u, b.u)
+    for method in ("residual", "kelly"):
+        np.testing.assert_allclose(estimate(a, method).eta, estimate(b, method).eta, rtol=1e-12)
+    # Elasticity: a roller's free component and the unsupported edges.
+    load = {"right": (0.0, -1.0)}
+    rolled = Elasticity(supports={"left": "x", "bottom": "y"}, traction=load)
+    listed = Elasticity(supports={"left": "x", "bottom": "y"}, traction={**load, "top": (0.0, 0.0)})
+    a, b = rolled.solve(mesh), listed.solve(mesh)
+    np.testing.assert_allclose(a.u, b.u)
+    ea, eb = estimate(a, "kelly").eta, estimate(b, "kelly").eta
+    np.testing.assert_allclose(ea, eb, rtol=1e-12)
+    # The roller's own component is held, so only the other one's residual counts:
+    # a solution with both components free there would differ.
+    free = Elasticity(supports={"bottom": "fixed"}, traction=load).solve(mesh)
+    parts = free.problem.flux_boundary(mesh)
+    left = mesh.boundaries["left"]
+    masks = [mask[:, np.isin(facets, left)] for facets, _, mask in parts]
+    assert np.concatenate(masks, axis=1).all()  # unsupported: both components natural
+    parts = rolled.flux_boundary(mesh)
+    masks = [mask[:, np.isin(facets, left)] for facets, _, mask in parts]
+    held = np.concatenate(masks, axis=1)
+    assert held.shape[1] == len(left) and not held[0].any() and held[1].all()
+
+
+def test_residual_scale_is_the_cells_thickness_on_sheared_cells():
+    """u = sin(pi y) on a 4 x 64 grid sheared by x += s y: the same error for every s.
+    The smaller mean width had kept growing with the shear (effectivity 4.9 to 28)."""
+    u = lambda x, y: np.sin(np.pi * y) + 0 * x  # noqa: E731
+    eff = []
+    for shear in (0.0, 8.0):
+        base = grid(4, 64)
+        mesh = MeshQuad1(np.stack([base.p[0] + shear * base.p[1], base.p[1]]), base.t)
+        s = Poisson(source=lambda x, y: np.pi**2 * u(x, y), dirichlet=u).solve(mesh)
+        fine = CellBasis(mesh, s.basis.elem, intorder=8)
+        x = np.asarray(fine.global_coordinates())
+        g = np.stack([0 * x[0], np.pi * np.cos(np.pi * x[1])])
+        err = np.sqrt(np.sum(np.sum((g - fine.interpolate(s.u).grad) ** 2, axis=0) * fine.dx))
+        eff.append(estimate(s, "residual").estimate / err)
+    assert eff[1] < 1.5 * eff[0], eff
+
+
+def test_a_rollers_reaction_is_not_a_residual():
+    """Uniaxial tension on rollers is solved exactly: every estimator vanishes. The
+    rollers' reactions (the held components of sigma n) are no residual; counting them
+    gives an estimate of order one."""
+    sides = {
+        "left": lambda x: np.isclose(x[0], 0.0),
+        "right": lambda x: np.isclose(x[0], 1.0),
+        "bottom": lambda x: np.isclose(x[1], 0.0),
+    }
+    mesh = jittered_grid(5, 5, amount=0.2, seed=2).with_boundaries(sides)
+    problem = Elasticity(supports={"left": "x", "bottom": "y"}, traction={"right": (1.0, 0.0)})
+    s = problem.solve(mesh)
+    for method in sorted(ESTIMATORS):
+        assert estimate(s, method).estimate < 1e-10, method

@@ -94,6 +94,26 @@ def test_anisotropic_edges_follow_the_direction(mesh):
     assert np.array_equal(edges, expected)
 
 
+def test_equal_directions_with_ratio_one_split_both_ways():
+    # Both tests hold for ratio 1 and equal parts; the second one had won (direction 1).
+    mesh = grid(1, 1)
+    edges, direction = element_edges(mesh, np.ones(1, dtype=bool), np.ones((2, 1)), ratio=1.0)
+    assert direction.tolist() == [2] and edges.all()
+    _, direction = element_edges(mesh, np.ones(1, dtype=bool), np.array([[1.0], [0.5]]), ratio=1.0)
+    assert direction.tolist() == [0]
+
+
+@pytest.mark.parametrize("amount", [0.1, 0.2, 0.249])
+def test_jittered_grid_cells_are_convex_below_a_quarter(amount):
+    for seed in range(10):
+        m = jittered_grid(8, 8, amount=amount, seed=seed)
+        x = m.p[:, m.t]
+        e = np.roll(x, -1, axis=1) - x
+        turn = e[0] * np.roll(e[1], -1, axis=0) - e[1] * np.roll(e[0], -1, axis=0)
+        # grid() cells run clockwise: every corner turns the same way as the cell.
+        assert (turn * np.sign(turn.sum(axis=0))).min() >= (1 - 4 * amount) / 64 - 1e-12
+
+
 def test_anisotropic_split_halves_the_cell_along_its_direction():
     # Splitting local edges 0 and 2 of a cell cuts it across direction 0 (1-to-2).
     mesh = grid(1, 1)

@@ -267,3 +267,31 @@ def test_transfer_refuses_an_old_basis_on_another_mesh():
     with pytest.raises(InvalidProblemError, match="basis_old is not on the mesh that was refined"):
         transfer_plan(refined, CellBasis(other, ElementQuad1()))
     transfer_plan(refined, CellBasis(mesh, ElementQuad1()))  # the right one is fine
+
+
+def test_nested_flag_holds_only_where_children_lie_on_their_parents_map():
+    """Later rounds on a jittered grid place vertices through the ORIGINAL cell's map:
+    a 1-to-4 child of a y-child is then off its parent's map, and the transfer there is
+    nodal interpolation, not exact. Such cells had been flagged nested."""
+    mesh, history = jittered_grid(5, 5, amount=0.3, seed=4), None
+    rng = np.random.default_rng(5)
+    off_map = 0
+    for k in range(4):
+        r = refine(mesh, circle_edges(mesh, centre=(0.3, 0.3), radius=0.3 / (k + 1)), history)
+        old_b = CellBasis(mesh, ElementQuad2())
+        u_old = rng.normal(size=old_b.N)
+        plan = transfer_plan(r, old_b)
+        new_b = CellBasis(r.mesh, ElementQuad2(), quadrature=(rng.uniform(size=(2, 5)), np.ones(5)))
+        x = np.asarray(new_b.global_coordinates()).reshape(2, -1)
+        # Independent: scikit-fem's point search evaluates the old field at the points.
+        old = (old_b.probes(x) @ u_old).reshape(r.mesh.t.shape[1], -1)
+        new = np.asarray(new_b.interpolate(plan.apply(u_old)))
+        template_nested = np.isin(r.template, list(NESTED_TEMPLATES))
+        assert not (plan.nested & ~template_nested).any()
+        assert np.abs(old - new)[plan.nested].max() < 1e-10
+        off = template_nested & ~plan.nested
+        off_map += int(off.sum())
+        if off.any():  # really not reproduced there: the flag was right to drop them
+            assert np.abs(old - new)[off].max() > 1e-6
+        mesh, history = r.mesh, r.history
+    assert off_map > 0  # the case arises
