@@ -48,7 +48,7 @@ from skfem import MeshQuad1
 from .errors import EstimatorWarning, FemAdaptError, InvalidProblemError
 from .estimate import ESTIMATORS, Indicators
 from .formulation import formulate
-from .mark import Marking, mark
+from .mark import MARKINGS, Marking, mark
 from .solve import solve as solve_refinement
 from .templates import MeshHistory, RefinedMesh, apply_refinement
 from .topology import quad_topology
@@ -487,6 +487,8 @@ def adapt(
         validate=bool(validate),
     )
     estimate_fn = _estimator(estimator)
+    if marking not in MARKINGS:
+        raise InvalidProblemError(f"marking must be one of {MARKINGS}, got {marking!r}")
     if tol is not None and estimator in ("kelly", "zz") and getattr(problem, "element", "") == "Q2":
         warnings.warn(
             f"tol={tol:g} is compared against the {estimator!r} estimate, which underestimates "
@@ -935,11 +937,9 @@ def _refiner(refine, c: float, y_faces: str, uniform: bool = False) -> Refiner:
 def _estimator(estimator) -> Callable:
     if callable(estimator):
         return estimator
-    if estimator not in ESTIMATORS:
-        raise AdaptError(
-            f"estimator must be one of {sorted(ESTIMATORS)} or a callable, got {estimator!r}",
-            round=0,
-            stage="estimate",
+    if estimator not in ESTIMATORS:  # before any round: an input error, not a round's
+        raise InvalidProblemError(
+            f"estimator must be one of {sorted(ESTIMATORS)} or a callable, got {estimator!r}"
         )
     return ESTIMATORS[estimator]
 
@@ -965,6 +965,8 @@ def _prepare_out(out, resume: bool) -> Path | None:
             raise AdaptError("resume=True needs out=", round=0, stage="resume")
         return None
     outdir = Path(out)
+    if outdir.exists() and not outdir.is_dir():
+        raise InvalidProblemError(f"out={outdir} is a file: expected a directory for the rounds")
     try:
         (outdir / "state").mkdir(parents=True, exist_ok=True)
     except OSError as e:

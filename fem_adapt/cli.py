@@ -37,7 +37,10 @@ Exit status
     Bad usage or bad input (any :class:`~fem_adapt.errors.FemAdaptError`): one
     line ``fem-adapt: error: <message>`` on stderr.
 130
-    Interrupted.
+    Interrupted (Ctrl-C).
+143
+    Terminated (SIGTERM); staged outputs are removed on the way out, as on any
+    failure (SIGKILL cannot be caught: it may leave hidden ``.*.part`` stages).
 
 On any failure no OUTPUT nor stats file is created (an existing file at that path
 is left untouched): both are staged in temporary files next to their targets and
@@ -51,6 +54,7 @@ import json
 import logging
 import math
 import re
+import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -82,6 +86,12 @@ class _UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # Python 3.11's argparse takes "-1e300" for an option ("expected 4 arguments"
+        # for --png-window); numbers with exponents are values too.
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+
     def error(self, message: str):  # type: ignore[override]
         # argparse would print the usage block and exit; we want one line.
         raise _UsageError(message)
@@ -209,6 +219,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="K",
         help="apply K rounds, re-evaluating --split-boundary / --split-where on each "
         "refined mesh; round k is also written as OUTPUT's stem + '_round{k}'",
+    )
+    refine.add_argument(
+        "--ignore-history",
+        action="store_true",
+        help="start afresh from INPUT's mesh alone; by default a file written by refine "
+        "(VTU, VTK, XDMF) gives its refinement history and y-regions, and the rounds go on "
+        "from them",
     )
     how = refine.add_mutually_exclusive_group()
     how.add_argument(
@@ -404,7 +421,7 @@ def _edges_from_file(path: str, topo: QuadTopology) -> np.ndarray:
         if not line:
             continue
         tokens = [tok for tok in _SEPARATORS.split(line) if tok]
-        if len(tokens) != 2 or not all(tok.isdigit() for tok in tokens):
+        if len(tokens) != 2 or not all(tok.isascii() and tok.isdigit() for tok in tokens):
             raise InvalidProblemError(
                 f"{path}:{lineno}: expected two vertex indices (non-negative integers), "
                 f"got {raw.strip()!r}"
@@ -604,11 +621,11 @@ def _check_distinct_paths(
 def _cmd_refine(args: argparse.Namespace) -> int:
     # Imported here so that --version and --help work even if a solver backend is broken.
     from .formulation import formulate
-    from .io import _check_target, read_mesh, stage_mesh, stage_text
+    from .io import _check_mesh_target, _check_target, read_mesh, stage_mesh, stage_text
     from .naive import naive_solution
     from .solve import solve
     from .stable import refine_stable
-    from .state import state_cell_data
+    from .state import saved_state, state_cell_data
     from .templates import apply_refinement
     from .validate import aspect_ratios, validate_refinement
 
@@ -636,9 +653,12 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             _window(args.png_window)
         except InvalidProblemError as err:
             raise _UsageError(f"--png-window: {err}") from None
-    # Where the outputs go, before a solve that may take minutes.
-    for _, path in outputs:
-        _check_target(path)
+    # Where the outputs go, and in which formats, before a solve that may take minutes.
+    for what, path in outputs:
+        if what == "-o" or what.startswith("round "):
+            _check_mesh_target(path)
+        else:
+            _check_target(path)
     started = time.perf_counter()
     mesh = read_mesh(args.input)
     scheme = "three" if args.three else "simple"
@@ -648,7 +668,16 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             "uses the simple formulation"
         )
     stable = args.stable is not False and not args.three and not args.naive
-    history, regions = None, None
+    history, regions = (None, None) if args.ignore_history else saved_state(args.input, mesh)
+    if history is not None:
+        # A file an earlier refine wrote: go on from its rounds, as one run with
+        # --rounds would (the stable rules need the y-regions and the history).
+        logger.info(
+            "%s carries a refinement history (%d y-regions): refining on from it "
+            "(--ignore-history starts afresh)",
+            args.input,
+            regions.n_regions,
+        )
     all_stats, staged = [], []
     try:
         for k in range(1, args.rounds + 1):
@@ -686,10 +715,21 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                 refined = apply_refinement(mesh, solution, history=history)
                 next_regions = None
             logger.info("round %d solved: %s", k, solution.summary())
+            must_split = split
+            if stable:
+                # A mandatory diagonal of a y-region opens the region instead: the
+                # diagonal becomes the diagonal of a grid cell, and is no edge to split.
+                must_split = solution.problem.base.mandatory
+                if (split & ~must_split).any():
+                    logger.info(
+                        "round %d: %d edges of S are diagonals of y-regions, which opened instead",
+                        k,
+                        int((split & ~must_split).sum()),
+                    )
             report = validate_refinement(
                 refined,
                 reference=mesh,
-                mandatory_pairs=topo.edges[:, split].T,
+                mandatory_pairs=topo.edges[:, must_split].T,
                 y=solution.n_y,
                 subdivision=3 if args.three else 2,
             )
@@ -904,6 +944,16 @@ def _one_line(text: object) -> str:
     return " ".join(str(text).split())
 
 
+class _Terminated(BaseException):  # noqa: N818 - a signal, like KeyboardInterrupt
+    """SIGTERM (what ``kill``, ``timeout`` and batch schedulers send)."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    # As an exception, so that staged outputs are discarded on the way out
+    # (the default action would leave their hidden .part directories behind).
+    raise _Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line tool.
 
@@ -916,13 +966,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     -------
     int
         The exit status (see the module docstring): 0, 1 (internal error),
-        2 (bad usage or input) or 130 (interrupted).
+        2 (bad usage or input), 130 (interrupted) or 143 (terminated by SIGTERM).
     """
     parser = build_parser()
     handler: logging.Handler | None = None
     package = logging.getLogger("fem_adapt")
     old_level = package.level
     args = None
+    try:
+        old_sigterm = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread: leave signals alone
+        old_sigterm = None
     try:
         try:
             args = parser.parse_args(argv)
@@ -946,12 +1000,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: error: interrupted", file=sys.stderr)
         return 130
+    except _Terminated:
+        print(f"{PROG}: error: terminated", file=sys.stderr)
+        return 143
     except Exception as e:
         if args is not None and getattr(args, "verbose", 0):
             logger.exception("internal error")
         print(f"{PROG}: internal error: {type(e).__name__}: {_one_line(e)}", file=sys.stderr)
         return EXIT_INTERNAL
     finally:
+        if old_sigterm is not None:
+            signal.signal(signal.SIGTERM, old_sigterm)
         if handler is not None:
             package.removeHandler(handler)
         package.setLevel(old_level)

@@ -46,7 +46,7 @@ import meshio
 import numpy as np
 from skfem import MeshQuad1
 
-from .errors import FemAdaptError, InvalidMeshError, MeshReadError
+from .errors import FemAdaptError, InvalidMeshError, InvalidProblemError, MeshReadError
 from .topology import QuadTopology, check_quad_mesh, quad_topology
 
 __all__ = [
@@ -539,6 +539,16 @@ def _check_target(path: Path) -> None:
         raise MeshWriteError(f"{path}: cannot write: {parent} {what}")
 
 
+def _check_mesh_target(path: Path, file_format: str | None = None) -> str:
+    """A path :func:`stage_mesh` can write (directory, a known format that stores
+    quads), checked before the work that produces the mesh; returns the format."""
+    _check_target(path)
+    fmt = _format_of(path, file_format, writing=True)
+    if fmt in _NO_QUAD_FORMATS:
+        raise MeshWriteError(f"{path}: the {fmt} format cannot store quad cells")
+    return fmt
+
+
 def _staging_dir(path: Path) -> Path:
     _check_target(path)
     parent = path.parent
@@ -563,6 +573,9 @@ def stage_bytes(path: str | os.PathLike, data: bytes) -> StagedWrite:
     except OSError as e:
         staged.discard()
         raise MeshWriteError(f"{path}: cannot write: {e.strerror or e}") from e
+    except BaseException:  # Ctrl-C, SIGTERM: no stage left behind
+        staged.discard()
+        raise
     return staged
 
 
@@ -760,11 +773,12 @@ def _checked_data(cell_data: Mapping[str, np.ndarray] | None, m: int) -> dict[st
         if a.dtype == bool:
             a = a.astype(np.int8)
         if a.ndim not in (1, 2) or a.shape[0] != m:
-            raise ValueError(
-                f"cell_data[{name!r}] must have shape ({m},) or ({m}, k), got {a.shape}"
+            raise InvalidProblemError(
+                f"cell_data[{name!r}] must have shape ({m},) or ({m}, k) for the mesh's {m} "
+                f"cells, got {a.shape}"
             )
         if name in ("boundary", "subdomain") or name.startswith(("gmsh:", "medit:")):
-            raise ValueError(f"cell_data name {name!r} is reserved for tags")
+            raise InvalidProblemError(f"cell_data name {name!r} is reserved for tags")
         out[str(name)] = a
     return out
 
@@ -796,10 +810,7 @@ def stage_mesh(
     path = Path(path)
     skmesh, data = _split_input(mesh)
     data.update(_checked_data(cell_data, skmesh.t.shape[1]))
-    _check_target(path)
-    fmt = _format_of(path, file_format, writing=True)
-    if fmt in _NO_QUAD_FORMATS:
-        raise MeshWriteError(f"{path}: the {fmt} format cannot store quad cells")
+    fmt = _check_mesh_target(path, file_format)
     staged = StagedWrite(path, _staging_dir(path))
     target = staged.staged_path
     buf = _stdio.StringIO()
@@ -833,6 +844,9 @@ def stage_mesh(
     except (Exception, SystemExit) as e:
         staged.discard()
         raise MeshWriteError(f"{path}: could not write {fmt}: {_meshio_reason(e, buf)}") from e
+    except BaseException:  # Ctrl-C, SIGTERM: no stage left behind
+        staged.discard()
+        raise
     return staged
 
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import meshio
 import numpy as np
 
-from .errors import MeshReadError
+from .errors import InvalidProblemError, MeshReadError
 from .stable import YRegions, find_regions
 from .templates import MeshHistory
 
-__all__ = ["state_cell_data", "save_state", "load_state"]
+__all__ = ["state_cell_data", "save_state", "load_state", "saved_state"]
 
 _KEYS = ("origin", "param", "origin_corners", "y_region_id", "y_role")
 
@@ -44,6 +44,14 @@ def save_state(path: str | os.PathLike, mesh, history: MeshHistory, regions: YRe
     """Write ``mesh`` with its refinement state (atomic, see :func:`fem_adapt.io.write_mesh`)."""
     from .io import write_mesh
 
+    t = mesh[1] if isinstance(mesh, tuple) else mesh.t
+    m = np.asarray(t).shape[1]
+    if history.n_faces != m:
+        raise InvalidProblemError(
+            f"the history describes {history.n_faces} faces, the mesh has {m}: it is the "
+            "history of another mesh (pass the one refine returned with this mesh)"
+        )
+
     write_mesh(path, mesh, cell_data=state_cell_data(history, regions))
 
 
@@ -65,7 +73,34 @@ def load_state(path: str | os.PathLike):
 
     path = Path(path)
     mesh = read_mesh(path)
-    raw = meshio.read(path)
+    history, regions = _read_state(path, mesh, required=True)
+    return mesh, history, regions
+
+
+def saved_state(path: str | os.PathLike, mesh) -> tuple[MeshHistory | None, YRegions | None]:
+    """The refinement state stored with ``mesh`` in ``path``, or ``(None, None)``.
+
+    For a mesh already read with :func:`fem_adapt.io.read_mesh`: a file written
+    by :func:`save_state` (or ``fem-adapt refine``) gives its history and
+    y-regions; a file without any of the state arrays gives none; one with only
+    some of them raises :class:`~fem_adapt.errors.MeshReadError`.
+    """
+    from .io import _DATA_FORMATS, _format_of
+
+    path = Path(path)
+    if _format_of(path, None, writing=False) not in _DATA_FORMATS:
+        return None, None  # no named cell data in such files (.msh, .su2, ...)
+    return _read_state(path, mesh, required=False)
+
+
+def _read_state(path: Path, mesh, required: bool):
+    from .io import _meshio_console
+
+    with _meshio_console():
+        raw = meshio.read(path)
+    present = [key for key in _KEYS if key in raw.cell_data]
+    if not present and not required:
+        return None, None
     blocks = [i for i, cb in enumerate(raw.cells) if cb.type == "quad"]
     data = {}
     for key in _KEYS:
@@ -90,4 +125,4 @@ def load_state(path: str | os.PathLike):
         raise MeshReadError(f"{path}: y-region data is inconsistent (not three faces each)")
     order = faces[np.lexsort((role[faces], region[faces]))]
     regions = find_regions(mesh.t, order.reshape(-1, 3)) if order.size else YRegions.empty()
-    return mesh, history, regions
+    return history, regions

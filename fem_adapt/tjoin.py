@@ -46,6 +46,9 @@ _AUTO_SCALE = 4
 # fusion-blossom stores weights as 32-bit integers; keep every sum well inside.
 _WEIGHT_BUDGET = 2**29
 
+# The largest integer weight of one matching edge (fusion-blossom: 32 bits).
+_MAX_EDGE_WEIGHT = 2**31 - 1
+
 # Removed edges in a :class:`TJoinSession` weigh this, and every finite sum of a
 # session's weights stays below it (else the session gives way to min_tjoin):
 # fusion-blossom keeps 8 times the weights in 32-bit integers.
@@ -469,6 +472,16 @@ def min_tjoin(
         info["backend"] = backend
     match = _match_fusion if backend == "fusion-blossom" else _match_pymatching
     max_weight = float(g.weight.max(initial=1.0))
+    if 2 * q * max_weight > _MAX_EDGE_WEIGHT:
+        # fusion-blossom takes 32-bit weights (it raised OverflowError); PyMatching
+        # would round the unit splits away next to such a weight.
+        raise InvalidProblemError(
+            f"a cost of {max_weight:g} (a y-configuration penalty c, relative to a split's 1) "
+            f"is beyond the T-join's integer weights, which allow at most "
+            f"{_MAX_EDGE_WEIGHT / (2 * q):.3g}: use a smaller c (above the number of edges "
+            "it only ranks refinements by their y count anyway), no_y to bar "
+            "y-configurations, or solver 'milp'"
+        )
     runs = 0.0  # the share of nodes on runs (degree <= 2), where it matters
     if reduce == "auto" or not whole:
         runs = np.count_nonzero(_edge_degrees(g.n_nodes, g.u, g.v) <= 2) / g.n_nodes

@@ -37,6 +37,11 @@ def corner_cross_products(p: np.ndarray, t: np.ndarray) -> np.ndarray:
     return ex[[3, 0, 1, 2]] * ey - ex * ey[[3, 0, 1, 2]]
 
 
+#: Largest coordinate magnitude accepted: its square, times the few factors of
+#: area and angle computations, stays far below the float range (1.8e308).
+_MAX_COORDINATE = 1e150
+
+
 def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False) -> None:
     """Check arrays describe a 2D quad mesh fem-adapt can refine.
 
@@ -68,6 +73,15 @@ def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False)
     if not np.all(np.isfinite(p)):
         bad = np.flatnonzero(~np.all(np.isfinite(p), axis=0))
         raise InvalidMeshError(f"points {_preview(bad)} have non-finite coordinates")
+    if p.size and np.abs(p).max() > _MAX_COORDINATE:
+        # Areas and cross products square the coordinates: beyond 1e150 they overflow,
+        # and orientation checks and angles fail far from the cause.
+        bad = np.flatnonzero(np.abs(p).max(axis=0) > _MAX_COORDINATE)
+        raise InvalidMeshError(
+            f"points {_preview(bad)} have coordinates up to {np.abs(p).max():.3g}, expected "
+            f"at most {_MAX_COORDINATE:g} in magnitude (products of coordinates would "
+            "overflow): rescale the mesh"
+        )
     n = p.shape[1]
     out = (t < 0) | (t >= n)
     if out.any():

@@ -674,3 +674,21 @@ def test_a_tolerance_on_q2_kelly_or_zz_warns():
         adapt(case.problem, case.mesh, rounds=1, estimator="residual", tol=1e-3)
         adapt(case.problem, case.mesh, rounds=1, estimator="zz")  # no tolerance to mislead
         adapt(make_case("Q1").problem, case.mesh, rounds=1, estimator="zz", tol=1e-3)
+
+
+def test_bad_options_are_refused_before_the_first_solve(tmp_path, monkeypatch):
+    """estimator, marking and out had failed as 'round 0, stage ...' (marking after
+    the first FE solve and estimate)."""
+    case = make_case("Q1")
+    solves = []
+    problem = case.problem
+    monkeypatch.setattr(type(problem), "solve", lambda self, mesh: solves.append(1))
+    (tmp_path / "f.vtu").write_text("")
+    for kw, message in [
+        ({"estimator": "foo"}, "estimator must be one of"),
+        ({"marking": "foo"}, "marking must be one of"),
+        ({"out": tmp_path / "f.vtu"}, "is a file: expected a directory"),
+    ]:
+        with pytest.raises(InvalidProblemError, match=message):
+            adapt(problem, case.mesh, rounds=2, **kw)
+    assert solves == []

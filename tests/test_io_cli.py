@@ -541,11 +541,12 @@ def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
         "not_edge": "# first edge is fine\n0 1\n0 6\n",
         "malformed": "0 1\n\n1 2 3\n",
         "negative": "0 -1\n",
+        "superscript": "0 1\n\u00b2 1\n",  # str.isdigit() accepts it, int() does not
     }
     files = {}
     for name, text in edges.items():
         files[name] = tmp_path / f"{name}.txt"
-        files[name].write_text(text)
+        files[name].write_text(text, encoding="utf-8")
     where = ["--split-where", "x > 0"]
     return {
         "missing": ([tmp_path / "missing.vtu", *where], "missing.vtu: no such file"),
@@ -561,6 +562,10 @@ def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
         "not_edge": ([good, "--split-edges", files["not_edge"]], "not_edge.txt:3: vertices [0, 6]"),
         "malformed": ([good, "--split-edges", files["malformed"]], "malformed.txt:3: expected two"),
         "negative": ([good, "--split-edges", files["negative"]], "negative.txt:1: expected two"),
+        "superscript": (
+            [good, "--split-edges", files["superscript"]],
+            "superscript.txt:2: expected two",
+        ),
         "no_edges_file": ([good, "--split-edges", tmp_path / "nope.txt"], "nope.txt: no such file"),
         "empty_s": ([good, "--split-where", "x > 1e9"], "S is empty (--split-where 'x > 1e9'"),
         "empty_file": ([good, "--split-edges", tmp_path / "good.vtu.empty"], "S is empty"),
@@ -864,3 +869,42 @@ def test_cli_y_max_aspect_over_stable_rounds_keeps_regions_openable(tmp_path, ca
     assert [r["formulation"] for r in rounds] == ["stable"] * 3
     assert rounds[-1]["opened"] > 0
     assert min(r["min_angle_deg"] for r in rounds) > 20
+
+
+def test_sigterm_during_refine_rounds_leaves_no_stages(tmp_path):
+    """kill / timeout send SIGTERM: refine --rounds had left a hidden .part
+    directory per written round, each holding a whole mesh."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from fem_adapt.io import write_mesh
+
+    write_mesh(tmp_path / "g.vtu", grid(120, 120))
+    cmd = [
+        sys.executable,
+        "-m",
+        "fem_adapt.cli",
+        "refine",
+        "g.vtu",
+        "--rounds",
+        "12",
+        "--split-where",
+        "np.abs(np.hypot(x - 0.5, y - 0.5) - 0.3) < 0.02",
+        "-o",
+        "out.vtu",
+        "--quiet",
+    ]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".*.part")) and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    assert proc.poll() is None, "finished before any stage appeared: make the job longer"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "terminated" in err
+    assert not list(tmp_path.glob(".*")), list(tmp_path.iterdir())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.vtu"]

@@ -815,3 +815,71 @@ def test_a_history_with_y_children_but_no_regions_warns():
         warnings.simplefilter("error", MissingRegionsWarning)
         formulate_stable(out.mesh, split, history=out.history, regions=out.regions)
         formulate_stable(plain.mesh, [0, 1], history=plain.history)
+
+
+def test_cli_rounds_with_mandatory_region_diagonals(tmp_path, capsys):
+    """A circle front over four stable rounds makes S hold diagonals of y-regions,
+    which open their region instead of being split. The CLI's check had demanded
+    their midpoints and refused the optimal refinement (exit 2, nothing written)."""
+    from fem_adapt.io import write_mesh
+
+    src = tmp_path / "g.vtu"
+    write_mesh(src, grid(16, 16))
+    expr = "np.abs(np.hypot(x - 0.5, y - 0.5) - 0.3) < 0.05"
+    stats = tmp_path / "s.json"
+    argv = ["refine", src, "--split-where", expr, "--rounds", "4", "-o", tmp_path / "c.vtu"]
+    code = main([str(a) for a in [*argv, "--stats-json", stats, "-v"]])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "diagonals of y-regions, which opened instead" in err
+    assert all(r["optimal"] for r in json.loads(stats.read_text()))
+
+
+def test_cli_refine_goes_on_from_the_history_in_its_input(tmp_path, capsys):
+    """Refining a file refine wrote continues its rounds: three calls give the same
+    mesh as one call with --rounds 3. The history in the file had been ignored (no
+    y-regions, angles down to 8 degrees by round 4)."""
+    from fem_adapt.io import read_mesh, write_mesh
+
+    src = tmp_path / "g.vtu"
+    write_mesh(src, grid(12, 12))
+    expr = ["--split-where", "np.abs(np.hypot(x - 0.5, y - 0.5) - 0.3) < 0.05", "--quiet"]
+    one = tmp_path / "one.vtu"
+    assert main(["refine", str(src), *expr, "--rounds", "3", "-o", str(one)]) == 0
+    previous = src
+    for k in range(1, 4):
+        nxt = tmp_path / f"step{k}.vtu"
+        assert main(["refine", str(previous), *expr, "-o", str(nxt)]) == 0
+        previous = nxt
+    a, b = read_mesh(one), read_mesh(previous)
+    assert np.array_equal(a.t, b.t) and np.allclose(a.p, b.p, rtol=0, atol=1e-12)
+    # --ignore-history: the third call starts afresh, with no y-regions.
+    stats = tmp_path / "fresh.json"
+    assert (
+        main(
+            [
+                "refine",
+                str(tmp_path / "step2.vtu"),
+                *expr,
+                "--ignore-history",
+                "-o",
+                str(tmp_path / "fresh.vtu"),
+                "--stats-json",
+                str(stats),
+            ]
+        )
+        == 0
+    )
+    assert json.loads(stats.read_text())["y_regions"] == 0
+
+
+def test_save_state_names_a_history_of_another_mesh(tmp_path):
+    from fem_adapt.errors import InvalidProblemError
+    from fem_adapt.state import save_state
+
+    mesh = grid(4, 4)
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    out = refine_stable(mesh, np.hypot(*(mid - 0.5)) < 0.3, c=1.0)
+    with pytest.raises(InvalidProblemError, match=r"describes \d+ faces, the mesh has 16"):
+        save_state(tmp_path / "x.vtu", mesh, out.history, out.regions)
+    assert list(tmp_path.iterdir()) == []

@@ -199,3 +199,25 @@ def test_session_refuses_weights_past_fusion_blossoms_sums_and_stays_usable():
     cheap = weight.copy()
     cheap[[0, 1, 2]] = 0.5
     assert float(cheap[session.solve(cheap, odd)].sum()) == 1.5
+
+
+@pytest.mark.parametrize("stable", [False, True])
+def test_a_penalty_beyond_the_integer_weights_is_named(stable):
+    """c = 1e12 had ended in fusion-blossom's OverflowError (an internal error in the
+    CLI); 1e9 still solves."""
+    from fem_adapt import InvalidProblemError, formulate, solve
+    from fem_adapt.meshes import grid
+    from fem_adapt.stable import refine_stable
+
+    mesh = grid(8, 8)
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    split = np.hypot(*(mid - 0.5)) < 0.2
+
+    def run(c):
+        if stable:
+            return refine_stable(mesh, split, c=c).refined.solution
+        return solve(formulate(mesh, split, c=c))
+
+    assert run(1e9).optimal
+    with pytest.raises(InvalidProblemError, match=r"cost of 1e\+12 .* at most 1.07e\+09"):
+        run(1e12)

@@ -455,3 +455,16 @@ def test_float_cell_indices_are_refused_not_truncated():
         aspect_ratios(mesh.p, t)
     with pytest.raises(InvalidMeshError, match=r"expected p \(2, N\) and t \(4, M\)"):
         aspect_ratios(mesh.p, mesh.t.T)
+
+
+def test_coordinates_whose_products_overflow_are_refused():
+    """A grid scaled by 1e200 had passed the input checks and then been called
+    inverted, naming cells of the refined mesh."""
+    from fem_adapt import InvalidMeshError, check_quad_mesh
+
+    m = grid(4, 4)
+    check_quad_mesh(1e140 * m.p, m.t)  # large but safe
+    with pytest.raises(InvalidMeshError, match=r"coordinates up to 1e\+200, expected at most"):
+        check_quad_mesh(1e200 * m.p, m.t)
+    with pytest.raises(InvalidMeshError, match="rescale"):
+        formulate(MeshQuad1(-1e160 * m.p, m.t), [0])
