@@ -1552,8 +1552,101 @@ def solve_stable_tjoin(
     Returns
     -------
     StableSolution
-        With ``nodes``, ``bound`` and ``info["root_bound"]``.
+        With ``nodes``, ``bound`` and ``info["root_bound"]``. A penalty without a
+        small integer scale (``c = pi``) is bracketed between its neighbours on a
+        grid of 1/16 (then 1/256), each solved exactly, which proves the optimum
+        when both agree (:mod:`fem_adapt.costgrid`); ``info["bracket_grid"]``
+        says which grid did.
     """
+    options = {
+        "node_limit": node_limit,
+        "root_iterations": root_iterations,
+        "node_iterations": node_iterations,
+        "max_branch": max_branch,
+        "skip_frozen_dive": skip_frozen_dive,
+        "repair_every": repair_every,
+    }
+    if backend == "auto" and not _cost_unit(problem)[1]:
+        bracketed = _solve_bracketed(problem, time_limit, options)
+        if bracketed is not None:
+            return bracketed
+    return _branch_and_bound(problem, backend=backend, time_limit=time_limit, **options)
+
+
+def _with_costs(problem: StableProblem, costs: np.ndarray) -> StableProblem:
+    """``problem`` with its face penalties and region penalties (concatenated, as
+    in :func:`_all_costs`) replaced."""
+    y = problem.base.y_costs
+    base = dataclasses.replace(problem.base, y_costs=costs[: y.size].reshape(y.shape))
+    return dataclasses.replace(problem, base=base, region_cost=costs[y.size :])
+
+
+def _all_costs(problem: StableProblem) -> np.ndarray:
+    return np.concatenate([problem.base.y_costs.ravel(), problem.region_cost])
+
+
+def _solve_bracketed(problem: StableProblem, time_limit: float, options: dict):
+    """The stable optimum for a penalty ``c`` without a small integer scale, from
+    exact solves at its neighbours on a grid (:mod:`fem_adapt.costgrid`); None
+    when the penalties take several such values (an opened region's credit makes
+    the optimum non-monotone in them, so only the chord of one penalty bounds it)."""
+    from .costgrid import penalty_value, solve_bracketed
+
+    start = time.perf_counter()
+    costs = _all_costs(problem)
+    allowed = np.concatenate(
+        [
+            np.broadcast_to(problem.base.allow_y, problem.base.y_costs.shape).ravel(),
+            np.ones(problem.n_regions, dtype=bool),
+        ]
+    )
+    penalty = penalty_value(
+        costs[allowed], lambda v: _integer_scale(np.array([v]), abs(v) + 1.0)[1]
+    )
+    if penalty is None:
+        return None
+    nodes = []
+
+    def solve_at(c: np.ndarray):
+        near = _with_costs(problem, c)
+        # A grid the weight budget cannot take exactly is solved rounded, unproved.
+        backend = "auto" if _cost_unit(near)[1] else "pymatching"
+        left = max(1.0, time_limit - (time.perf_counter() - start))
+        solution = _branch_and_bound(near, backend=backend, time_limit=left, **options)
+        nodes.append(solution.nodes)
+        return solution, solution.bound
+
+    def true_value(solution: StableSolution) -> float:
+        return evaluate_stable(problem, solution.split, solution.opened, solution.grid_x)[0]
+
+    result = solve_bracketed(penalty, costs, solve_at, true_value, monotone=False)
+    found = result.solution
+    return _make(
+        problem,
+        found.split.copy(),
+        found.opened.copy(),
+        found.grid_x.copy(),
+        solver="tjoin",
+        seconds=time.perf_counter() - start,
+        optimal=result.optimal,
+        bound=result.bound,
+        nodes=int(sum(nodes)),
+        info={**found.info, "bracket_grid": result.grid},
+    )
+
+
+def _branch_and_bound(
+    problem: StableProblem,
+    *,
+    backend: str,
+    node_limit: int,
+    time_limit: float,
+    root_iterations: int,
+    node_iterations: int,
+    max_branch: int,
+    skip_frozen_dive: bool,
+    repair_every: int,
+) -> StableSolution:
     import heapq
 
     start = time.perf_counter()
@@ -1700,6 +1793,9 @@ def solve_stable_tjoin(
         raise InfeasibleRefinementError("no stable refinement satisfies the constraints")
     open_bounds = [lb for lb, _, _, _ in heap if lb < best_value]
     bound = min([best_value, *open_bounds]) if limited else best_value
+    if not exact_unit:
+        # The relaxations matched rounded weights: no bound is proved.
+        bound, limited = -np.inf, True
     split, opened, x = best
     log.debug("stable tjoin: %d nodes, %d regions, %s", nodes, r, "limited" if limited else "exact")
     return _make(

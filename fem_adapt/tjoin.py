@@ -17,6 +17,7 @@ needed for exactness, so the radius is a pure performance choice.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from fractions import Fraction
@@ -1122,7 +1123,9 @@ def solve_tjoin(
         Its costs must be per face (:attr:`RefinementProblem.per_face`).
     backend : {"auto", "fusion-blossom", "pymatching"}
         The matching library; ``"auto"`` (default) takes fusion-blossom for
-        integer-like costs and PyMatching when costs need a fine integer scale.
+        integer-like costs and PyMatching when costs need a fine integer scale;
+        costs that are no simple fractions are bracketed on a grid and solved
+        exactly there (:mod:`fem_adapt.costgrid`).
     localize : bool
         Solve on balls around T with the exactness certificate of the module
         docstring (default); False solves on the whole graph.
@@ -1137,7 +1140,9 @@ def solve_tjoin(
     Returns
     -------
     RefinementSolution
-        ``optimal`` is True unless costs had to be rounded to integers.
+        ``optimal`` is True unless costs had to be rounded to integers (an
+        explicit backend) or the bracketing grids could not separate the
+        optimum (then ``bound`` is the chord's).
 
     Raises
     ------
@@ -1151,10 +1156,17 @@ def solve_tjoin(
         )
     start = time.perf_counter()
     g = strip_graph(problem)
+    kw = {"localize": localize, "radius": radius, "reduce": reduce}
+    if backend == "auto" and not _integer_scale(g.weight, float(g.weight.sum()))[1]:
+        return _solve_bracketed(problem, start, **kw)
+    return _solve_strip_graph(problem, g, start, backend=backend, **kw)
+
+
+def _solve_strip_graph(
+    problem: RefinementProblem, g: StripGraph, start: float, *, backend: str, **kw
+) -> RefinementSolution:
     try:
-        used, dual, info = min_tjoin(
-            g, backend=backend, localize=localize, radius=radius, reduce=reduce
-        )
+        used, dual, info = min_tjoin(g, backend=backend, **kw)
     except _Unmatchable as err:
         raise _infeasible(problem, err.faces) from None
     labels = g.label[used]
@@ -1176,3 +1188,42 @@ def solve_tjoin(
             f"bound {solution.bound}"
         )
     return solution
+
+
+def _simple_fraction(value: float) -> bool:
+    return _integer_scale(np.array([value]), abs(value) + 1.0)[1]
+
+
+def _solve_bracketed(problem: RefinementProblem, start: float, **kw) -> RefinementSolution:
+    """Penalties without a small integer scale (``c = pi``): the exact solves at the
+    neighbouring grid values bracket the optimum (:mod:`fem_adapt.costgrid`)."""
+    from .costgrid import penalty_value, solve_bracketed
+
+    costs = problem.y_costs
+
+    def solve_at(c: np.ndarray):
+        near = dataclasses.replace(problem, y_costs=c)
+        solution = _solve_strip_graph(near, strip_graph(near), start, backend="auto", **kw)
+        return solution, solution.bound
+
+    result = solve_bracketed(
+        penalty_value(costs[:, problem.allow_y], _simple_fraction),
+        costs,
+        solve_at,
+        lambda solution: (
+            make_solution(
+                problem, solution.split, solver="tjoin", seconds=0.0, optimal=False
+            ).objective
+        ),
+        monotone=bool(np.all(costs >= 0)),
+    )
+    log.debug("bracketed penalties on the grid 1/%d: %s", result.grid, result)
+    return make_solution(
+        problem,
+        result.solution.split,
+        solver="tjoin",
+        seconds=time.perf_counter() - start,
+        optimal=result.optimal,
+        bound=result.bound,
+        info={**result.solution.info, "bracket_grid": result.grid, "exact_costs": False},
+    )

@@ -1,0 +1,112 @@
+"""Bracketing penalties that are no simple fractions: bounds against brute force."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fem_adapt import formulate, solve
+from fem_adapt.costgrid import GRIDS, penalty_value, solve_bracketed
+from fem_adapt.meshes import grid, jittered_grid
+from fem_adapt.stable import formulate_stable, refine_stable, solve_stable_milp, solve_stable_tjoin
+
+
+def _exact(v: float) -> bool:
+    return float(v * 1000).is_integer()
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    lines=st.lists(st.tuples(st.integers(0, 60), st.integers(-6, 12)), min_size=1, max_size=12),
+    c=st.floats(0.01, 9.0, allow_nan=False),
+)
+def test_chord_bound_against_brute_force(lines, c):
+    """Refinements as lines A + c B (B may be negative: an opened region's credit).
+    The bound never exceeds the optimum, the value is a true cost, and 'optimal'
+    means the optimum."""
+    a = np.array([float(x) for x, _ in lines])
+    b = np.array([float(y) for _, y in lines])
+
+    def solve_at(cost: np.ndarray):
+        k = int(np.argmin(a + cost[0] * b))
+        return k, float(a[k] + cost[0] * b[k])
+
+    optimum = float(np.min(a + c * b))
+    result = solve_bracketed(c, np.array([c]), solve_at, lambda k: a[k] + c * b[k], monotone=False)
+    assert result.bound <= optimum + 1e-9
+    assert result.value >= optimum - 1e-9
+    assert result.value == pytest.approx(a[result.solution] + c * b[result.solution])
+    if result.optimal:
+        assert result.value == pytest.approx(optimum, abs=1e-9)
+    # Two lines crossing strictly inside the finest grid cell are the only way to miss.
+    if not result.optimal:
+        q = GRIDS[-1]
+        lo, hi = np.floor(c * q) / q, np.ceil(c * q) / q
+        assert np.argmin(a + lo * b) != np.argmin(a + hi * b)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    rows=st.lists(
+        st.tuples(st.integers(0, 40), st.integers(0, 5), st.integers(0, 5)), min_size=1, max_size=10
+    ),
+    c=st.tuples(st.floats(0.01, 5.0), st.floats(0.01, 5.0)),
+)
+def test_monotone_bound_for_several_penalties(rows, c):
+    """Two different inexact penalties, non-negative counts: the rounded-down solve
+    bounds the optimum."""
+    a = np.array([r[0] for r in rows], dtype=float)
+    b = np.array([[r[1], r[2]] for r in rows], dtype=float)
+    costs = np.array(c)
+
+    def solve_at(cost: np.ndarray):
+        values = a + b @ cost
+        k = int(np.argmin(values))
+        return k, float(values[k])
+
+    optimum = float(np.min(a + b @ costs))
+    result = solve_bracketed(None, costs, solve_at, lambda k: a[k] + b[k] @ costs, monotone=True)
+    assert result.bound <= optimum + 1e-9 <= result.value + 2e-9
+    if result.optimal:
+        assert result.value == pytest.approx(optimum, abs=1e-9)
+
+
+def test_penalty_value():
+    assert penalty_value(np.array([0.0, np.pi, 1.0, np.pi]), _exact) == np.pi
+    assert penalty_value(np.array([0.0, 1.0]), _exact) is None
+    assert penalty_value(np.array([np.pi, np.e]), _exact) is None
+
+
+def _circle(mesh, r=0.3):
+    mid = mesh.p[:, mesh.facets].mean(axis=1)
+    return np.abs(np.hypot(*(mid - 0.5)) - r) < 0.06
+
+
+@pytest.mark.parametrize("c", [np.pi, np.sqrt(2), 1 / np.sqrt(2), np.e])
+def test_simple_t_join_proves_irrational_penalties_optimal(c):
+    """c = pi had given 'bound -inf, optimal False' (PyMatching on rounded weights)."""
+    mesh = jittered_grid(9, 8, amount=0.2, seed=3)
+    problem = formulate(mesh, _circle(mesh), c=c)
+    a, b = solve(problem), solve(problem, "milp")
+    assert a.optimal and b.optimal
+    assert a.objective == pytest.approx(b.objective, rel=1e-12)
+    assert a.bound == pytest.approx(a.objective) and a.info["bracket_grid"] in GRIDS
+
+
+@pytest.mark.parametrize("c", [np.pi, np.sqrt(2)])
+def test_stable_rounds_prove_irrational_penalties_optimal(c):
+    """The stable search had called rounded-weight searches optimal without proof."""
+    from fem_adapt import quad_topology
+
+    mesh, history, regions = grid(10, 10), None, None
+    for _ in range(3):
+        topo = quad_topology(mesh.p, mesh.t)
+        problem = formulate_stable(topo, _circle(mesh), c=c, history=history, regions=regions)
+        a, b = solve_stable_tjoin(problem), solve_stable_milp(problem)
+        assert a.optimal and b.optimal
+        assert a.objective == pytest.approx(b.objective, rel=1e-12)
+        out = refine_stable(mesh, _circle(mesh), c=c, history=history, regions=regions)
+        mesh, history, regions = out.mesh, out.history, out.regions
+    assert regions.n_regions > 0
