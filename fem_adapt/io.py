@@ -107,6 +107,8 @@ _NOT_TAGS = frozenset(
         "origin",
         "template",
         "y_region",
+        "y_region_id",
+        "y_role",
         "vtkOriginalCellIds",
         "vtkGhostType",
     }
@@ -204,7 +206,11 @@ def _pick_tag_key(available: Mapping[str, np.ndarray], preferred: tuple[str, ...
     for key in preferred:
         if key in available:
             return key
-    rest = sorted(k for k in available if k not in _NOT_TAGS)
+    rest = sorted(
+        k
+        for k in available
+        if k not in _NOT_TAGS and not k.startswith(tuple(_NAME_PREFIX.values()))
+    )
     return rest[0] if rest else None
 
 
@@ -238,6 +244,32 @@ def _su2_marker_names(path: Path) -> dict[int, str]:
                 tag += 1
                 names[tag] = name
     return names
+
+
+_NAME_PREFIX = {"boundary": "boundary:", "subdomain": "subdomain:"}
+
+
+def _flag_names(mesh: meshio.Mesh) -> tuple[dict[int, str], dict[int, str]]:
+    """Tag names written as 0/1 cell data (``boundary:NAME``, ``subdomain:NAME``
+    beside the integer ``boundary`` / ``subdomain`` arrays): (boundary tag -> name,
+    subdomain tag -> name)."""
+    out: tuple[dict[int, str], dict[int, str]] = ({}, {})
+    for names, what in zip(out, ("boundary", "subdomain"), strict=True):
+        tags = mesh.cell_data.get(what)
+        if tags is None:
+            continue
+        for key, arrays in mesh.cell_data.items():
+            if not key.startswith(_NAME_PREFIX[what]) or len(key) == len(_NAME_PREFIX[what]):
+                continue
+            marked = [
+                np.asarray(t).ravel()[np.asarray(a).ravel() == 1]
+                for t, a in zip(tags, arrays, strict=False)
+                if np.asarray(t).size == np.asarray(a).size
+            ]
+            values = np.unique(np.concatenate(marked)) if marked else np.zeros(0)
+            if values.size == 1:
+                names[int(values[0])] = key[len(_NAME_PREFIX[what]) :]
+    return out
 
 
 def _field_names(mesh: meshio.Mesh) -> tuple[dict[int, str], dict[int, str]]:
@@ -388,6 +420,9 @@ def read_mesh(path: str | os.PathLike) -> MeshQuad1:
         raise InvalidMeshError(f"{path}: {e}") from e
 
     line_names, face_names = _field_names(mesh)
+    if fmt in _DATA_FORMATS:
+        flag_lines, flag_faces = _flag_names(mesh)
+        line_names, face_names = {**line_names, **flag_lines}, {**face_names, **flag_faces}
     if fmt == "su2":
         line_names = {**line_names, **_su2_marker_names(path)}
     boundaries = _read_boundaries(path, mesh, topo, line_names)
@@ -756,6 +791,17 @@ def _meshio_mesh(
             cell_data["boundary"] = blocks(np.full(m, -1, np.int32), line_tags)
         if s_sets:
             cell_data["subdomain"] = blocks(quad_tags, np.full(nl, -1, np.int32))
+        # meshio keeps no field data in these formats: the names of tags travel as
+        # one 0/1 array each ("boundary:airfoil"), which read_mesh turns back into names.
+        for tag, name in b_labels.items():
+            if nl:
+                flags = (line_tags == tag).astype(np.int32)
+                cell_data[f"{_NAME_PREFIX['boundary']}{name}"] = blocks(
+                    np.zeros(m, np.int32), flags
+                )
+        for tag, name in s_labels.items():
+            flags = (quad_tags == tag).astype(np.int32)
+            cell_data[f"{_NAME_PREFIX['subdomain']}{name}"] = blocks(flags, np.zeros(nl, np.int32))
         for name, a in data.items():
             if fmt == "xdmf":
                 a = _xdmf_attribute(a)
@@ -777,7 +823,9 @@ def _checked_data(cell_data: Mapping[str, np.ndarray] | None, m: int) -> dict[st
                 f"cell_data[{name!r}] must have shape ({m},) or ({m}, k) for the mesh's {m} "
                 f"cells, got {a.shape}"
             )
-        if name in ("boundary", "subdomain") or name.startswith(("gmsh:", "medit:")):
+        if name in ("boundary", "subdomain") or name.startswith(
+            ("gmsh:", "medit:", *_NAME_PREFIX.values())
+        ):
             raise InvalidProblemError(f"cell_data name {name!r} is reserved for tags")
         out[str(name)] = a
     return out

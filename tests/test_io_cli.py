@@ -261,8 +261,11 @@ def test_vtu_round_trip_of_a_tagged_mesh(tmp_path):
     assert np.array_equal(back.p, mesh.p) and np.array_equal(back.t, mesh.t)
     for name in ("1", "2"):
         assert np.array_equal(back.boundaries[name], mesh.boundaries[name])
-    # VTU keeps integer tags; the name "front" had no integer: it got the next one.
-    assert [np.array_equal(v, np.arange(10)) for v in back.subdomains.values()] == [True]
+    # The name "front" had no integer: it got the next one, and travels as its alias.
+    assert sorted(back.subdomains) == ["1", "front"]
+    assert all(np.array_equal(v, np.arange(10)) for v in back.subdomains.values())
+    for name in ("airfoil", "farfield"):  # the SU2 marker names, kept by VTU now
+        assert np.array_equal(back.boundaries[name], mesh.boundaries[name])
 
 
 def test_vtu_round_trip_of_a_refined_mesh(tmp_path):
@@ -908,3 +911,29 @@ def test_sigterm_during_refine_rounds_leaves_no_stages(tmp_path):
     assert "terminated" in err
     assert not list(tmp_path.glob(".*")), list(tmp_path.iterdir())
     assert sorted(p.name for p in tmp_path.iterdir()) == ["g.vtu"]
+
+
+@pytest.mark.parametrize("ext", ["vtu", "vtk", "xdmf"])
+def test_tag_names_survive_data_formats(tmp_path, capsys, ext):
+    """VTU, VTK and XDMF had kept only the integer tags: a second refine named by
+    --split-boundary bottom had failed ('the input has tags 1, 2')."""
+    mesh = (
+        grid(4, 4)
+        .with_boundaries({"bottom": lambda x: np.isclose(x[1], 0), "left": lambda x: x[0] < 1e-9})
+        .with_subdomains({"core": lambda x: x[0] < 0.5})
+    )
+    write_mesh(tmp_path / f"in.{ext}", mesh)
+    back = read_mesh(tmp_path / f"in.{ext}")
+    for name in ("bottom", "left"):
+        assert np.array_equal(np.sort(back.boundaries[name]), np.sort(mesh.boundaries[name]))
+    assert np.array_equal(np.sort(back.subdomains["core"]), np.sort(mesh.subdomains["core"]))
+    first, second = tmp_path / f"a.{ext}", tmp_path / f"b.{ext}"
+    code, _, err = run(
+        capsys, "refine", tmp_path / f"in.{ext}", "--split-boundary", "left", "-o", first, "--quiet"
+    )
+    assert code == 0, err
+    code, _, err = run(
+        capsys, "refine", first, "--split-boundary", "bottom", "-o", second, "--quiet"
+    )
+    assert code == 0, err
+    assert {"bottom", "left"} <= set(read_mesh(second).boundaries)
