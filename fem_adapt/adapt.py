@@ -985,12 +985,13 @@ def _prepare_out(out, resume: bool) -> Path | None:
 def _check_resumed_format(outdir: Path, mesh_format: str) -> None:
     """A resumed run writes its rounds in the saved run's format: another one
     would leave some rounds in each (round_007.vtu beside round_007.xdmf)."""
+    saved = sorted((outdir / "state").glob("round_[0-9][0-9][0-9].npz"))
     for other in MESH_FORMATS:
         if other != mesh_format and any(outdir.glob(f"round_[0-9][0-9][0-9]*.{other}")):
             raise AdaptError(
                 f"{outdir} holds the saved run's meshes as .{other}: resume with "
                 f"mesh_format={other!r} (--mesh-format {other}), not {mesh_format!r}",
-                round=0,
+                round=_round_of(saved[-1]) if saved else 0,
                 stage="resume",
             )
 
@@ -1243,6 +1244,7 @@ def _initial_state(mesh, outdir, resume: bool, options: AdaptOptions, problem) -
     wanted = _options_json(options, problem)
     # The last round that refined: a round that stopped is recomputed, since the
     # new stopping rules may let it continue.
+    unreadable = []
     for path in reversed(files):
         try:
             with np.load(path, allow_pickle=False) as data:
@@ -1258,12 +1260,28 @@ def _initial_state(mesh, outdir, resume: bool, options: AdaptOptions, problem) -
                 return _load_state(data)
         except AdaptError:
             raise
-        except Exception as e:
-            raise AdaptError(f"cannot read {path}: {e}", round=0, stage="resume") from e
+        except Exception as e:  # noqa: BLE001 - any damage: the round before may do
+            # Rounds are written atomically, so only outside damage gets here; the
+            # round before is as good a start (this one is computed again).
+            reason = "it holds Python objects" if "allow_pickle" in str(e) else str(e)
+            log.warning("resume: cannot read %s (%s): trying the round before", path, reason)
+            unreadable.append(path)
+    if unreadable and len(unreadable) == len(files):
+        raise AdaptError(
+            f"cannot read any saved round in {outdir / 'state'} (the last, {unreadable[0]}, and "
+            f"{len(unreadable) - 1} before it): resume without them or start afresh",
+            round=_round_of(unreadable[0]),
+            stage="resume",
+        )
     log.warning(
         "resume: nothing to resume in %s (no complete refined round): starting from round 0", outdir
     )
     return _State(round=0, mesh=mesh)
+
+
+def _round_of(path: Path) -> int:
+    """The round of a state file ``round_007.npz``."""
+    return int(path.stem.split("_")[-1])
 
 
 def _load_state(data) -> _State:

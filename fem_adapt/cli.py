@@ -334,12 +334,8 @@ def _add_run(sub, common) -> None:
     run.add_argument("--max-elements", type=_count, metavar="N", help="never solve more elements")
     run.add_argument("--rounds", type=_count, metavar="K", help="default: 20")
     run.add_argument("--tol", type=_positive, metavar="TOL", help="stop at estimate <= TOL")
-    run.add_argument(
-        "--theta", type=_fraction, default=0.5, metavar="T", help="marking fraction (0.5)"
-    )
-    run.add_argument(
-        "--marking", choices=("doerfler", "maximum"), default="doerfler", help="default: doerfler"
-    )
+    run.add_argument("--theta", type=_fraction, metavar="T", help="marking fraction (0.5)")
+    run.add_argument("--marking", choices=("doerfler", "maximum"), help="default: doerfler")
     run.add_argument(
         "--estimator",
         choices=("residual", "kelly", "zz"),
@@ -350,7 +346,6 @@ def _add_run(sub, common) -> None:
     run.add_argument(
         "--ratio",
         type=_at_least_one,
-        default=2.0,
         metavar="R",
         help="directional indicators within this factor refine both directions (2)",
     )
@@ -359,14 +354,12 @@ def _add_run(sub, common) -> None:
         "--c",
         dest="c",
         type=_non_negative,
-        default=1.0,
         metavar="C",
         help="penalty of one y-configuration relative to one split (default 1.0)",
     )
     run.add_argument(
         "--y-faces",
         choices=("square", "all"),
-        default="square",
         help="where y-configurations may go (default: square faces of the original "
         "parametrisation)",
     )
@@ -852,6 +845,10 @@ def _rate_text(rate: float, form: str) -> str:
     return form.format(rate) if math.isfinite(rate) else ""
 
 
+#: ``run`` options whose default is set after checking what --uniform ignores.
+RUN_DEFAULTS = {"theta": 0.5, "marking": "doerfler", "ratio": 2.0, "c": 1.0, "y_faces": "square"}
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from .adapt import adapt, convergence_rate, plot_convergence
 
@@ -860,6 +857,26 @@ def _cmd_run(args: argparse.Namespace) -> int:
             f"--uniform splits every edge every round: there is nothing for --{args.refine} "
             "to choose"
         )
+    if args.uniform:
+        given = [
+            flag
+            for flag, value in (
+                ("--theta", args.theta),
+                ("--marking", args.marking),
+                ("--ratio", args.ratio),
+                ("-c", args.c),
+                ("--y-faces", args.y_faces),
+                ("--isotropic", args.isotropic or None),
+            )
+            if value is not None
+        ]
+        if given:
+            raise _UsageError(
+                f"--uniform marks and splits every edge, so {', '.join(given)} would do nothing"
+            )
+    for name, default in RUN_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
     if args.y_faces != "square" and args.refine != "simple" and not args.uniform:
         raise _UsageError(
             f"--y-faces {args.y_faces} applies to --simple; the stable refinement (the "

@@ -443,6 +443,14 @@ def test_cli_run(tmp_path, capsys):
         (["run", "lshape", "--out", "X", "--ratio", "0.5"], "expected a finite number >= 1"),
         (["run", "lshape", "--out", "X", "--uniform", "--stable"], "nothing for --stable"),
         (["run", "lshape", "--out", "X", "--uniform", "--simple"], "nothing for --simple"),
+        (
+            ["run", "lshape", "--out", "X", "--uniform", "-c", "3", "--theta", "0.3"],
+            "--uniform marks and splits every edge, so --theta, -c would do nothing",
+        ),
+        (
+            ["run", "lshape", "--out", "X", "--uniform", "--y-faces", "all", "--isotropic"],
+            "so --y-faces, --isotropic would do nothing",
+        ),
         (["run", "lshape", "--out", "X", "--y-faces", "all"], "applies to --simple"),
         (["run", "lshape", "--out", "X", "--stable", "--simple"], "not allowed with"),
     ],
@@ -692,3 +700,28 @@ def test_bad_options_are_refused_before_the_first_solve(tmp_path, monkeypatch):
         with pytest.raises(InvalidProblemError, match=message):
             adapt(problem, case.mesh, rounds=2, **kw)
     assert solves == []
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "objects"])
+def test_resume_steps_back_over_a_damaged_last_round(case, tmp_path, caplog, damage):
+    """A damaged last state file had stopped the resume ('round 0, stage resume', or
+    numpy's allow_pickle message); the round before is as good a start."""
+    adapt(case.problem, case.mesh, rounds=3, out=tmp_path)
+    last = sorted((tmp_path / "state").glob("round_*.npz"))[-1]
+    if damage == "truncated":
+        last.write_bytes(last.read_bytes()[:200])
+    elif damage == "garbage":
+        last.write_bytes(b"not a numpy file at all")
+    else:
+        np.savez(last, rows=np.array([{"a": 1}], dtype=object))
+    with caplog.at_level("WARNING", logger="fem_adapt"):
+        resumed = adapt(case.problem, case.mesh, rounds=5, out=tmp_path, resume=True)
+    assert f"cannot read {last}" in caplog.text and "trying the round before" in caplog.text
+    full = adapt(case.problem, case.mesh, rounds=5)
+    assert strip(resumed.rows) == strip(full.rows)
+    # Every saved round damaged: one error naming the files, at the last round.
+    for path in (tmp_path / "state").glob("round_*.npz"):
+        path.write_bytes(b"junk")
+    with pytest.raises(AdaptError, match="cannot read any saved round") as info:
+        adapt(case.problem, case.mesh, rounds=7, out=tmp_path, resume=True)
+    assert info.value.stage == "resume" and info.value.round > 0
