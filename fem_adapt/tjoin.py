@@ -941,6 +941,7 @@ class TJoinCache:
         self._unit_metric: dict[int, object] = {}  # component -> unit-weight CSR (_metric)
         self.solves = 0
         self.builds = 0
+        self._local = np.zeros(n, dtype=np.int64)  # scratch: graph node -> part node
 
     def seed(self, weight: np.ndarray, odd: np.ndarray, used: np.ndarray) -> None:
         """Start from a known minimum T-join ``used`` of ``weight`` and T = ``odd``."""
@@ -961,10 +962,12 @@ class TJoinCache:
         nodes = np.append(
             np.sort(_gather(self._node_order, self._node_start, ids)), g.boundary_node
         )
+        # Local numbers through one kept buffer: only these nodes' entries are read.
+        self._local[nodes] = np.arange(nodes.size)
         sub = StripGraph(
             n_nodes=int(nodes.size),
-            u=np.searchsorted(nodes, g.u[edges]),
-            v=np.searchsorted(nodes, g.v[edges]),
+            u=self._local[g.u[edges]],
+            v=self._local[g.v[edges]],
             weight=weight[edges],
             label=g.label[edges],
             face=g.face,
