@@ -393,7 +393,7 @@ def adapt(
         Initial mesh (ignored when resuming from a saved round).
     estimator : {"residual", "kelly", "zz"} or callable
         ``estimator(solution) -> Indicators``.
-    marking : {"doerfler", "maximum"}
+    marking : {"doerfler", "maximum", "all"}
     theta : float
         Doerfler fraction or fraction of the maximum.
     anisotropic : bool
@@ -416,7 +416,7 @@ def adapt(
         for uniform rounds (which insert no y-configuration) and ``y_faces="all"``.
         On the L-shape the stable step needs 2051 DOFs for 1% energy error
         against 2608; on the elasticity bracket (``cases.bracket``) its estimate
-        converges at rate 0.5 against 0.4.
+        converges at rate 0.47 against 0.41 (to 2e4 DOFs).
     mark_edges : callable, optional
         ``mark_edges(solution, indicators) -> (E,) bool`` replaces marking (for
         edge thresholds such as :func:`fem_adapt.mark.edges_above`).
@@ -1163,7 +1163,8 @@ def _write_round_mesh(path: Path, state: _State, solution, indicators, marked, e
     )
     # meshio picks the format from the file name; the temporary name hides it.
     if path.suffix == ".xdmf":
-        # Inline XML data: one self-contained file that needs no h5py.
+        # Inline XML data: one self-contained file (meshio's writer imports h5py
+        # all the same, hence the check in adapt).
         _atomic_write_path(
             path, lambda name: meshio.write(name, mio, file_format="xdmf", data_format="XML")
         )

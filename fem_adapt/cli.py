@@ -4,17 +4,20 @@ Usage::
 
     fem-adapt refine INPUT -o OUTPUT [--split-edges FILE] [--split-boundary TAG]
                                      [--split-where EXPR] [-c C] [--three]
+                                     [--stable | --simple] [--rounds K]
+                                     [--ignore-history]
                                      [--solver {auto,tjoin,milp} | --naive]
-                                     [--time-limit SECONDS] [--stats-json FILE]
+                                     [--y-max-aspect A] [--time-limit SECONDS]
+                                     [--stats-json FILE]
                                      [--png FILE [--png-window XMIN XMAX YMIN YMAX]]
-                                     [-v] [--quiet]
+                                     [-v | --quiet]
     fem-adapt run CASE --out DIR [--element {Q1,Q2}] [--uniform] [--max-dofs N]
                                  [--max-elements N] [--rounds K] [--tol TOL]
                                  [--theta T] [--marking {doerfler,maximum}]
                                  [--estimator {residual,kelly,zz}] [--isotropic]
                                  [--ratio R] [-c C] [--y-faces {square,all}]
-                                 [--stable | --simple] [--resume] [--no-meshes] [-v]
-                                 [--quiet]
+                                 [--stable | --simple] [--resume] [--no-meshes]
+                                 [--mesh-format {vtu,xdmf}] [-v | --quiet]
     fem-adapt --version
 
 ``run`` runs the adaptive loop (:func:`fem_adapt.adapt.adapt`) on a case of the
@@ -382,7 +385,7 @@ def _add_run(sub, common) -> None:
     run.add_argument(
         "--resume", action="store_true", help="continue from the last complete round in DIR"
     )
-    run.add_argument("--no-meshes", action="store_true", help="do not write round_XXX.vtu")
+    run.add_argument("--no-meshes", action="store_true", help="do not write the round_XXX meshes")
     run.add_argument(
         "--mesh-format",
         choices=("vtu", "xdmf"),
@@ -890,7 +893,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise InvalidProblemError(f"--out {out}: cannot create the directory: {e}") from None
     max_dofs = args.max_dofs
     if max_dofs is None and args.max_elements is None and args.tol is None:
-        # The mesh grows 2.5 to 3 times a round: 20 rounds unbounded outgrow any memory.
+        # The mesh grows 1.5 to 3 times a round: 20 rounds unbounded outgrow any memory.
         max_dofs = RUN_DEFAULT_DOFS
         if args.rounds is None:  # with --rounds K the user bounded the run already
             logger.warning(

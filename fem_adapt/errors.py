@@ -33,7 +33,7 @@ class FemAdaptError(Exception):
 
 
 class InvalidMeshError(FemAdaptError, ValueError):
-    """The mesh is not a valid 2D all-quad, manifold, positively oriented mesh."""
+    """The mesh is not a valid 2D all-quad, manifold, consistently oriented mesh."""
 
 
 class InvalidProblemError(FemAdaptError, ValueError):

@@ -35,7 +35,7 @@ def jittered_grid(nx: int, ny: int, *, amount: float = 0.25, seed: int = 0) -> M
 
 
 def annulus(n_around: int, n_along: int, *, r_inner: float = 1.0, r_outer: float = 2.0):
-    """The paper's "cylinder" as a planar annulus, counter-clockwise cells.
+    """The paper's "cylinder" as a planar annulus, clockwise cells.
 
     Returns
     -------

@@ -39,6 +39,22 @@ def solve(
         For ``milp``.
     backend : str
         Matching library for ``tjoin``.
+
+    Returns
+    -------
+    RefinementSolution
+        The split mask, y-configurations, objective, bound and ``optimal``.
+
+    Raises
+    ------
+    InvalidProblemError
+        Not a RefinementProblem, an unknown method, per-halfedge costs with
+        ``tjoin``, or a penalty beyond the T-join's integer weights.
+    InfeasibleRefinementError
+        No conforming refinement splits S (odd parity that nothing may repair),
+        naming the faces.
+    SolverError
+        The MIP found no solution within ``time_limit``, or an internal check failed.
     """
     if not isinstance(problem, RefinementProblem):
         raise InvalidProblemError(

@@ -443,6 +443,14 @@ def formulate_stable(
     InfeasibleRefinementError
         A region that must both open (a mandatory edge in it) and stay frozen (a
         forbidden long edge).
+    InvalidProblemError
+        Per-halfedge costs, an empty S, or a history or regions that do not fit
+        the mesh (face count, geometry, region faces and vertex roles).
+
+    Warns
+    -----
+    MissingRegionsWarning
+        A history with y-configuration faces but no regions.
     """
     from .formulation import as_topology
 
@@ -1510,8 +1518,9 @@ def solve_stable_tjoin(
     rules in regions ``r1..rk`` (at most ``max_branch``, most broken first) is
     partitioned into ``k + 1`` children: ``r1`` frozen; ``r1`` opened and ``r2``
     frozen; ...; all of them opened. Nodes are explored best bound first and
-    pruned against the incumbent, which two dives (every violating region
-    opened, or every one frozen) provide up front. Exact when the search ends;
+    pruned against the incumbent, which a dive provides up front (every
+    violating region opened, or, with ``skip_frozen_dive`` only when that finds
+    nothing, every one frozen). Exact when the search ends;
     on a node or time limit the incumbent is returned with the smallest open
     bound and ``optimal=False``.
 
@@ -2159,12 +2168,31 @@ def refine_stable(
 ) -> StableRefinedMesh:
     """Formulate, solve and apply one stable round.
 
+    Parameters
+    ----------
+    mesh : skfem.MeshQuad1
+    split : (E,) bool array or edge ids
+        The mandatory set S (edges as ``mesh.facets``).
+    c, forbid, no_y, history, regions
+        As for :func:`formulate_stable`.
+    method : {"auto", "tjoin", "milp"}
+        As for :func:`solve_stable`; ``time_limit`` bounds it.
+    topology : QuadTopology, optional
+        ``mesh``'s topology, if already built.
+
     Returns
     -------
     StableRefinedMesh
         ``.refined`` (RefinedMesh, its ``solution`` a :class:`StableSolution`) and
         ``.regions`` for the next round: pass ``history=out.history,
         regions=out.regions`` with ``out.mesh``.
+
+    Raises
+    ------
+    InvalidProblemError, InfeasibleRefinementError
+        From :func:`formulate_stable`; also when ``mesh`` is not a MeshQuad1.
+    SolverError
+        The search found no refinement within its limits.
     """
     from .formulation import as_topology
 

@@ -381,8 +381,9 @@ def _unmatched(comp: np.ndarray, has_free: np.ndarray, odd_local: np.ndarray) ->
 def _match_fusion(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np.ndarray, float]:
     import fusion_blossom as fb
 
-    # Weights are positive (zero-cost edges were contracted) unless rounding hit 0.
-    w = np.maximum((2 * q * sub.weight).round(), 2).astype(np.int64)
+    # Weights are positive (zero-cost edges were contracted) unless rounding hit 0;
+    # fusion-blossom wants them even (it panicked on rounded odd ones).
+    w = 2 * np.maximum((q * sub.weight).round(), 1).astype(np.int64)
     edges = list(zip(sub.a.tolist(), sub.b.tolist(), w.tolist(), strict=True))
     init = fb.SolverInitializer(sub.n_total, edges, list(range(sub.n, sub.n_total)))
     solver = fb.SolverSerial(init)
@@ -1151,6 +1152,9 @@ def solve_tjoin(
     ------
     InfeasibleRefinementError
         Naming the faces whose parity cannot be repaired.
+    InvalidProblemError
+        Per-halfedge costs, an unknown backend, or a penalty beyond the integer
+        weights of the matching (at most about 1e9 per edge).
     """
     if not problem.per_face:
         raise InvalidProblemError(

@@ -66,7 +66,8 @@ class Poisson:
         ``kappa du/dn = g(x, y)`` on each named boundary.
     exact, exact_grad : callable, optional
         Exact solution ``u(x, y)`` and its gradient ``(2, ...)``; with
-        ``exact_grad`` :meth:`error` returns the energy error.
+        ``exact_grad`` :meth:`error` returns the energy error
+        ``sqrt(int kappa |grad(u - u_h)|^2)``.
     linear_solver : {"direct", "cg"}
     """
 
@@ -154,10 +155,11 @@ class Poisson:
         return f + kappa * (hess[0, 0] + hess[1, 1])
 
     def error(self, solution: FESolution) -> float | None:
-        """H1 seminorm of ``u - u_h`` (the energy norm for ``kappa = 1``)."""
+        """Energy norm ``sqrt(int kappa |grad(u - u_h)|^2)`` of the error (the H1
+        seminorm for ``kappa = 1``), the norm the estimators measure."""
         if self.exact_grad is None:
             return None
-        return h1_seminorm_error(solution, self.exact_grad)
+        return h1_seminorm_error(solution, self.exact_grad, weight=self.coefficient(solution.mesh))
 
     # -- helpers ------------------------------------------------------------
 
@@ -172,8 +174,15 @@ class Poisson:
         return np.asarray(basis.get_dofs(facets).all(), dtype=np.int64)
 
 
-def h1_seminorm_error(solution: FESolution, exact_grad: Callable, *, extra_order: int = 4) -> float:
-    """``|u - u_h|_{H^1}`` with a quadrature ``extra_order`` above the basis's.
+def h1_seminorm_error(
+    solution: FESolution,
+    exact_grad: Callable,
+    *,
+    extra_order: int = 4,
+    weight: np.ndarray | None = None,
+) -> float:
+    """``|u - u_h|_{H^1}`` with a quadrature ``extra_order`` above the basis's; with
+    ``weight`` ``(M,)`` per element, ``sqrt(int weight |grad(u - u_h)|^2)``.
 
     The exact gradient may be singular at a vertex (the L-shape's corner); a
     Gauss rule never samples vertices, and the higher order keeps the
@@ -186,4 +195,5 @@ def h1_seminorm_error(solution: FESolution, exact_grad: Callable, *, extra_order
     x = np.asarray(fine.global_coordinates())
     g = np.asarray(exact_grad(x[0], x[1]))
     diff = g - uh.grad
-    return float(np.sqrt(np.sum(np.sum(diff**2, axis=tuple(range(diff.ndim - 2))) * fine.dx)))
+    dx = fine.dx if weight is None else fine.dx * np.asarray(weight)[:, None]
+    return float(np.sqrt(np.sum(np.sum(diff**2, axis=tuple(range(diff.ndim - 2))) * dx)))

@@ -110,3 +110,14 @@ def test_stable_rounds_prove_irrational_penalties_optimal(c):
         out = refine_stable(mesh, _circle(mesh), c=c, history=history, regions=regions)
         mesh, history, regions = out.mesh, out.history, out.regions
     assert regions.n_regions > 0
+
+
+@pytest.mark.parametrize("backend", ["fusion-blossom", "pymatching"])
+def test_an_explicit_backend_rounds_and_says_so(backend):
+    """An explicit backend is not bracketed: rounded weights, no proof. fusion-blossom
+    had panicked there ('odd weight value', a BaseException)."""
+    mesh = grid(8, 8)
+    problem = formulate(mesh, [0, 1, 2], c=np.pi)
+    rounded = solve(problem, backend=backend)
+    assert not rounded.optimal and rounded.bound == -np.inf
+    assert rounded.objective >= solve(problem, "milp").objective - 1e-9

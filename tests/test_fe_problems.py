@@ -238,3 +238,26 @@ def test_elasticity_errors(y_mesh):
         Elasticity(nu=0.5, supports={"left": "fixed"})
     with pytest.raises(InvalidProblemError, match="'fixed', 'x', 'y'"):
         Elasticity(supports={"left": "z"}).solve(y_mesh)
+
+
+def test_poisson_error_is_the_energy_norm():
+    """kappa = 4 had left the error at |u - u_h|_H1 while the estimate measured energy
+    (the efficiency doubled)."""
+    u = lambda x, y: np.sin(np.pi * x) * np.sin(np.pi * y)  # noqa: E731
+
+    def grad_u(x, y):
+        return np.stack(
+            [
+                np.pi * np.cos(np.pi * x) * np.sin(np.pi * y),
+                np.pi * np.sin(np.pi * x) * np.cos(np.pi * y),
+            ]
+        )
+
+    mesh = grid(8, 8)
+    errors = []
+    for kappa in (1.0, 4.0):
+        problem = Poisson(
+            kappa=kappa, source=lambda x, y, k=kappa: 2 * np.pi**2 * k * u(x, y), exact_grad=grad_u
+        )
+        errors.append(problem.error(problem.solve(mesh)))
+    np.testing.assert_allclose(errors[1], 2.0 * errors[0], rtol=1e-10)
