@@ -57,10 +57,15 @@ class Bracketed:
 
 
 def penalty_value(costs: np.ndarray, exact: Callable[[float], bool]) -> float | None:
-    """The one value of ``costs`` that is no simple fraction (``exact`` says which
-    are), or None when there are several such values (or none)."""
-    values = [v for v in np.unique(costs).tolist() if not exact(v)]
-    return values[0] if len(values) == 1 else None
+    """The penalty to bracket: the one value of ``costs`` that is no simple fraction
+    (``exact`` says which are), else the one non-zero value (a simple fraction whose
+    scale the weight budget of a large problem cannot take), else None."""
+    values = np.unique(costs).tolist()
+    inexact = [v for v in values if not exact(v)]
+    if len(inexact) == 1:
+        return inexact[0]
+    nonzero = [v for v in values if v != 0]
+    return nonzero[0] if not inexact and len(nonzero) == 1 else None
 
 
 def solve_bracketed(

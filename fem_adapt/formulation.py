@@ -175,9 +175,20 @@ def _edge_mask(topo: QuadTopology, value, name: str) -> np.ndarray:
     return _index_mask(topo.n_edges, value, name)
 
 
+#: Penalties closer to 0 than this (a split costs 1) are floating-point noise
+#: (``0.1 * 3 - 0.3``): they are 0, which the solvers contract, instead of
+#: weights that integer matchings would round up to a whole unit.
+NOISE = 1e-12
+
+
+def snap_noise(costs: np.ndarray) -> np.ndarray:
+    """``costs`` with entries within :data:`NOISE` of 0 set to 0 (a copy)."""
+    return np.where(np.abs(costs) < NOISE, 0.0, costs)
+
+
 def _y_costs(topo: QuadTopology, c) -> np.ndarray:
     m = topo.n_faces
-    arr = np.asarray(c, dtype=np.float64)
+    arr = snap_noise(np.asarray(c, dtype=np.float64))
     if arr.ndim == 0:
         arr = np.full((4, m), float(arr))
     elif arr.shape == (m,):

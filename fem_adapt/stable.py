@@ -50,7 +50,7 @@ from .errors import (
     _preview,
     _require_mesh,
 )
-from .formulation import RefinementProblem, _index_mask, formulate, indicators
+from .formulation import RefinementProblem, _index_mask, formulate, indicators, snap_noise
 from .milp import RowBuilder
 from .solution import relative_gap, solution_summary
 from .stripgraph import TURN, StripGraph
@@ -461,7 +461,7 @@ def formulate_stable(
     c_arr = np.asarray(c, dtype=np.float64)
     if c_arr.ndim == 2:
         raise InvalidProblemError("the stable formulation takes constant or per-face costs")
-    c_face = np.broadcast_to(c_arr, (m,)).astype(np.float64)
+    c_face = snap_noise(np.broadcast_to(c_arr, (m,)).astype(np.float64))
     param = history.param if history is not None else None
     redges = regions.edges(topo)
     # A mandatory diagonal means the region must be refined there: open it instead.
@@ -1027,7 +1027,9 @@ def _lagrange_pairs(
 def _cost_unit(problem: StableProblem) -> tuple[int, bool]:
     """An integer ``q`` with every cost (splits, y-faces, regions) a multiple of
     ``1 / q``, and whether that is exact (``_integer_scale``)."""
-    costs = np.concatenate([[1.0], problem.base.face_costs, problem.region_cost])
+    # Faces that may take no y never pay their penalty: only the others count.
+    base = problem.base
+    costs = np.concatenate([[1.0], base.face_costs[base.allow_y], problem.region_cost])
     return _integer_scale(costs, float(np.abs(costs).sum()))
 
 

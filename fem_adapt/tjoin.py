@@ -47,8 +47,10 @@ _AUTO_SCALE = 4
 # fusion-blossom stores weights as 32-bit integers; keep every sum well inside.
 _WEIGHT_BUDGET = 2**29
 
-# The largest integer weight of one matching edge (fusion-blossom: 32 bits).
+# The largest integer weight of one matching edge (fusion-blossom: 32 bits), and
+# of all of a matching (its dual sum is 32 bits too); PyMatching's per edge.
 _MAX_EDGE_WEIGHT = 2**31 - 1
+_PYMATCHING_MAX_WEIGHT = 2**24 - 1
 
 # Removed edges in a :class:`TJoinSession` weigh this, and every finite sum of a
 # session's weights stays below it (else the session gives way to min_tjoin):
@@ -389,6 +391,14 @@ def _match_fusion(sub: _Subgraph, odd_local: np.ndarray, q: int) -> tuple[np.nda
     solver = fb.SolverSerial(init)
     solver.solve(fb.SyndromePattern(odd_local.tolist()))
     used = np.asarray(solver.subgraph(), dtype=np.int64)
+    primal = int(w[used].sum())
+    if primal > _MAX_EDGE_WEIGHT:
+        # Its dual sum (32 bits) has overflowed: the matching is not proved.
+        raise InvalidProblemError(
+            f"the optimum costs about {primal / (2 * q):.4g} (splits plus penalties), beyond "
+            f"fusion-blossom's 32-bit sums ({_MAX_EDGE_WEIGHT / (2 * q):.4g}): use a smaller "
+            "c, no_y to bar y-configurations, or solver 'milp'"
+        )
     dual = solver.sum_dual_variables() / (2 * q)
     return used, float(dual)
 
@@ -469,11 +479,20 @@ def min_tjoin(
         info.update(rounds=0, subgraph_nodes=0, odd_nodes=0, scale=1, exact_costs=True)
         return np.empty(0, dtype=np.int64), 0.0, info
     q, exact = _integer_scale(g.weight, float(g.weight.sum()))
+    max_weight = float(g.weight.max(initial=1.0))
     if backend == "auto":
-        backend = "pymatching" if q > _AUTO_SCALE and _has_pymatching() else "fusion-blossom"
+        fine = q > _AUTO_SCALE and _has_pymatching()
+        # PyMatching's weights stop at 2^24 - 1; fusion-blossom's at 2^31.
+        fits = q * max_weight <= _PYMATCHING_MAX_WEIGHT
+        backend = "pymatching" if fine and fits else "fusion-blossom"
         info["backend"] = backend
     match = _match_fusion if backend == "fusion-blossom" else _match_pymatching
-    max_weight = float(g.weight.max(initial=1.0))
+    if backend == "pymatching" and q * max_weight > _PYMATCHING_MAX_WEIGHT:
+        raise InvalidProblemError(
+            f"a cost of {max_weight:g} at the integer scale {q} is beyond PyMatching's "
+            f"weights (at most {_PYMATCHING_MAX_WEIGHT}): use backend 'auto' or "
+            "'fusion-blossom', or solver 'milp'"
+        )
     if 2 * q * max_weight > _MAX_EDGE_WEIGHT:
         # fusion-blossom takes 32-bit weights (it raised OverflowError); PyMatching
         # would round the unit splits away next to such a weight.

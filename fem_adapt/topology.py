@@ -195,14 +195,18 @@ class QuadTopology:
 
         Parameters
         ----------
-        pairs : (K, 2) int array of vertex indices 0..N-1, in either order.
+        pairs : (K, 2) int array of vertex indices, in either order; a pair with an
+            index outside 0..N-1 (a vertex another mesh added) is no edge.
         """
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         n = self.n_vertices
+        # Out of range, a key min * n + max could equal a real edge's: (c, n + j) is
+        # the key of (c + 1, j).
+        inside = ((pairs >= 0) & (pairs < n)).all(axis=1)
         keys = np.minimum(pairs[:, 0], pairs[:, 1]) * n + np.maximum(pairs[:, 0], pairs[:, 1])
         all_keys = self.edges[0].astype(np.int64) * n + self.edges[1]  # sorted
         idx = np.minimum(np.searchsorted(all_keys, keys), len(all_keys) - 1)
-        return np.where(all_keys[idx] == keys, idx, -1)
+        return np.where(inside & (all_keys[idx] == keys), idx, -1)
 
     def edge_ids(self, pairs: np.ndarray) -> np.ndarray:
         """Edge index of each vertex pair, shape (K,).

@@ -75,7 +75,8 @@ def test_monotone_bound_for_several_penalties(rows, c):
 
 def test_penalty_value():
     assert penalty_value(np.array([0.0, np.pi, 1.0, np.pi]), _exact) == np.pi
-    assert penalty_value(np.array([0.0, 1.0]), _exact) is None
+    assert penalty_value(np.array([0.0, 1.0]), _exact) == 1.0  # the one non-zero value
+    assert penalty_value(np.array([0.5, 1.0]), _exact) is None
     assert penalty_value(np.array([np.pi, np.e]), _exact) is None
 
 
@@ -121,3 +122,45 @@ def test_an_explicit_backend_rounds_and_says_so(backend):
     rounded = solve(problem, backend=backend)
     assert not rounded.optimal and rounded.bound == -np.inf
     assert rounded.objective >= solve(problem, "milp").objective - 1e-9
+
+
+def test_penalties_at_the_edges_of_the_integer_weights():
+    """Found by a helper's random search; each had given a wrong 'optimal' answer or an
+    untyped crash."""
+    from fem_adapt import InvalidProblemError
+    from fem_adapt.topology import quad_topology
+
+    # Floating-point noise around 0 had been rounded up to a whole split (13 for 11).
+    for c in (0.1 * 3 - 0.3, 1e-13, -1e-17):
+        problem = formulate(grid(4, 4), [0, 5, 9, 17, 30], c=c)
+        a = solve(problem)
+        assert a.optimal and a.objective == pytest.approx(11.0)
+        assert (
+            solve_stable_tjoin(formulate_stable(grid(4, 4), [0, 5, 9, 17, 30], c=c)).objective == 11
+        )
+    # Half-integers beyond the weight budget: fusion-blossom had panicked (odd weights).
+    odd = formulate(grid(1, 3), [1], c=2e8 + 0.5)
+    assert solve(odd).objective == pytest.approx(solve(odd, "milp").objective)
+    # Weights beyond PyMatching's 2^24: a ValueError had escaped; now solved and proved.
+    m = grid(3, 3)
+    fe = quad_topology(m.p, m.t).face_edges
+    big = formulate(m, fe[[0, 1], 4], c=123456.789, forbid=fe[[2, 3], 4])
+    a, b = solve(big), solve(big, "milp")
+    assert a.optimal and a.objective == pytest.approx(b.objective)
+    stable = formulate_stable(grid(4, 4), [0, 5, 9, 17, 30], c=123456.789)
+    a, b = solve_stable_tjoin(stable), solve_stable_milp(stable)
+    assert a.optimal and a.objective == pytest.approx(b.objective)
+    # An optimum beyond fusion-blossom's 32-bit sums: a typed error, not 'internal error'.
+    m = grid(6, 6)
+    fe = quad_topology(m.p, m.t).face_edges
+    s = np.r_[fe[[0, 1], 0], fe[[0, 1], 14]]
+    f = np.setdiff1d(np.r_[fe[[2, 3], 0], fe[[2, 3], 14]], s)
+    with pytest.raises(InvalidProblemError, match="beyond fusion-blossom's 32-bit sums"):
+        solve(formulate(m, s, c=1e9, forbid=f))
+
+
+def test_an_irrational_penalty_nothing_pays_is_no_obstacle_to_the_proof():
+    """No face may take a y: c = pi had left the stable search unproved."""
+    problem = formulate_stable(grid(2, 2), [0], c=np.pi, no_y=np.ones(4, dtype=bool))
+    a = solve_stable_tjoin(problem)
+    assert a.optimal and a.objective == 3.0

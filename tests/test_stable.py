@@ -883,3 +883,83 @@ def test_save_state_names_a_history_of_another_mesh(tmp_path):
     with pytest.raises(InvalidProblemError, match=r"describes \d+ faces, the mesh has 16"):
         save_state(tmp_path / "x.vtu", mesh, out.history, out.regions)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_grid_inner_edges_with_new_vertices_are_not_taken_for_old_edges():
+    """An opened region's new inner edge (c, L1), L1 a new vertex id n + j, has the key
+    of the old edge (c + 1, j): apply_stable had given it that edge's midpoint, and
+    returned cells using a far-away vertex without any error (1 in about 1150 random
+    rounds; this is one, found by a helper)."""
+    from fem_adapt.meshes import annulus
+    from fem_adapt.topology import quad_topology
+    from fem_adapt.validate import validate_refinement
+
+    m, _ = annulus(7, 3)
+    c0 = np.array([2, 2, 2, 2, 0.5, 1, 1, 3, 0.5, 0.5, 2, 3, 2, 2, 2, 0.5, 1, 3, 3, 0.5, 3.0])
+    o1 = refine_stable(m, [3, 10, 17, 28, 33, 37, 40, 48], c=c0, forbid=[14, 24, 25, 30, 32, 36])
+    o2 = refine_stable(
+        o1.mesh,
+        [57],
+        c=1000.0,
+        forbid=[2, 33, 44, 56, 60, 61, 62, 71],
+        history=o1.history,
+        regions=o1.regions,
+    )
+    s3 = [
+        0,
+        1,
+        11,
+        12,
+        14,
+        19,
+        20,
+        21,
+        23,
+        25,
+        26,
+        28,
+        30,
+        32,
+        34,
+        41,
+        42,
+        43,
+        46,
+        54,
+        55,
+        56,
+        59,
+        60,
+        67,
+        74,
+        76,
+        77,
+        82,
+        84,
+        91,
+        93,
+        99,
+        100,
+        101,
+        104,
+        106,
+        110,
+        112,
+        113,
+        115,
+        116,
+        117,
+    ]
+    o3 = refine_stable(
+        o2.mesh,
+        s3,
+        c=1.0,
+        no_y=[10, 18, 23, 25, 27, 34, 43],
+        history=o2.history,
+        regions=o2.regions,
+    )
+    assert o3.refined.solution.opened.any()
+    validate_refinement(o3.refined, reference=o2.mesh)
+    topo = quad_topology(m.p, m.t)
+    n = topo.n_vertices
+    assert (topo.find_edges(np.array([[0, n], [n + 1, 2], [-1, 0]])) == -1).all()
