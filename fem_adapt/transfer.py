@@ -231,24 +231,32 @@ def _relocate(mesh_old, cell, xi, target, candidates) -> None:
         out = np.flatnonzero(_outside(xi))
 
 
-def _on_parent_map(mesh_old, mesh_new, parent: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """(M',) bool: each child's corners are its parent's map of its template corners.
+def _on_parent_map(corners_old: np.ndarray, mesh_new, parent, local, candidate) -> np.ndarray:
+    """(M',) bool: ``candidate`` children whose corners are their parent's map of
+    their template corners (``corners_old`` (2, 4, M): the old cells' corners).
 
     A nested template's child is then the parent map composed with an
     axis-parallel affine map, and its space lies in the parent's. Vertices placed
     through a non-affine ORIGINAL cell (a later round's split of a y-child) sit
     off the parent's map: the child's template is nested, its space is not.
     """
-    out = np.empty(parent.size, dtype=bool)
-    for lo in range(0, parent.size, _CHUNK):
-        part = slice(lo, lo + _CHUNK)
-        corners = mesh_old.p[:, mesh_old.t[:, parent[part]]]  # (2, 4, n)
-        a, b = local[0, :, part], local[1, :, part]  # (4, n)
-        w = _bilinear_weights(a, b)
-        mapped = sum(corners[:, j, None, :] * w[j][None] for j in range(4))  # (2, 4, n)
-        actual = mesh_new.p[:, mesh_new.t[:, part]]
-        size = np.abs(corners - corners.mean(axis=1, keepdims=True)).max(axis=(0, 1))
-        out[part] = np.abs(mapped - actual).max(axis=(0, 1)) <= 1e-9 * size
+    out = np.zeros(parent.size, dtype=bool)
+    ids = np.flatnonzero(candidate)
+    # Each old cell's extent, once: the tolerance is relative to the parent.
+    extent = np.maximum(np.ptp(corners_old[0], axis=0), np.ptp(corners_old[1], axis=0))
+    for lo in range(0, ids.size, _CHUNK):
+        kids = ids[lo : lo + _CHUNK]
+        cells = parent[kids]
+        w = _bilinear_weights(local[0][:, kids], local[1][:, kids])  # (4, n) each
+        t_new = mesh_new.t[:, kids]
+        miss = np.zeros(kids.size)
+        for d in range(2):
+            x = corners_old[d][:, cells]  # (4, n): the parent's corners
+            mapped = x[0] * w[0] + x[1] * w[1] + x[2] * w[2] + x[3] * w[3]
+            off = np.abs(mapped - mesh_new.p[d][t_new])
+            for k in range(4):  # the child's corners: rows, cheaper than a reduction
+                np.maximum(miss, off[k], out=miss)
+        out[kids] = miss <= 1e-9 * extent[cells]
     return out
 
 
@@ -376,6 +384,6 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     table = np.zeros(256, dtype=bool)
     table[list(NESTED_TEMPLATES)] = True
     nested = table[np.asarray(refined.template, dtype=np.int64) & 0xFF]
-    nested &= _on_parent_map(mesh_old, mesh_new, parent, local)
+    nested = _on_parent_map(corners_old, mesh_new, parent, np.asarray(local), nested)
     nested.setflags(write=False)
     return TransferPlan(matrix=matrix, n_components=dim, nested=nested)
