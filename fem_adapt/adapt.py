@@ -414,8 +414,8 @@ def adapt(
         (:func:`simple_refiner`, Problem 6 with y-configurations in parametric
         squares only), or any :data:`Refiner`. None (default): stable, or simple
         for uniform rounds (which insert no y-configuration) and ``y_faces="all"``.
-        On the L-shape the stable step needs 2051 DOFs for 1% energy error
-        against 2608; on the elasticity bracket (``cases.bracket``) its estimate
+        On the L-shape the stable step needs 2034 DOFs for 1% energy error
+        against 2717; on the elasticity bracket (``cases.bracket``) its estimate
         converges at rate 0.47 against 0.41 (to 2e4 DOFs).
     mark_edges : callable, optional
         ``mark_edges(solution, indicators) -> (E,) bool`` replaces marking (for
