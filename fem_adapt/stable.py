@@ -58,6 +58,7 @@ from .tjoin import (
     TJoinCache,
     WholeGraph,
     _integer_scale,
+    _simple_fraction,
     _Unmatchable,
     fresh_tjoin,
     min_tjoin,
@@ -1618,9 +1619,7 @@ def _solve_bracketed(problem: StableProblem, time_limit: float, options: dict):
             np.ones(problem.n_regions, dtype=bool),
         ]
     )
-    penalty = penalty_value(
-        costs[allowed], lambda v: _integer_scale(np.array([v]), abs(v) + 1.0)[1]
-    )
+    penalty = penalty_value(costs[allowed], _simple_fraction)
     if penalty is None:
         return None
     nodes = []
@@ -1679,6 +1678,7 @@ def _branch_and_bound(
     unit, exact_unit = _cost_unit(problem)
     if not exact_unit:
         unit = np.inf
+    close = _CLOSE_UNITS / unit if np.isfinite(unit) else 0.0
 
     def rounded(bound: float) -> float:
         if not np.isfinite(unit) or not np.isfinite(bound):
@@ -1745,7 +1745,7 @@ def _branch_and_bound(
                 on_feasible,
                 first=root_out if root and np.array_equal(state, root_state) else None,
                 rounded=rounded,
-                close=_CLOSE_UNITS / unit if np.isfinite(unit) else 0.0,
+                close=close,
             )
             nodes += 1
             if (
@@ -1766,7 +1766,7 @@ def _branch_and_bound(
                     on_feasible,
                     first=out,
                     rounded=rounded,
-                    close=_CLOSE_UNITS / unit if np.isfinite(unit) else 0.0,
+                    close=close,
                 )
                 if more[0] > bound:
                     bound, mu, out = more

@@ -28,7 +28,7 @@ from scipy.sparse import coo_matrix, csc_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError
-from .formulation import RefinementProblem
+from .formulation import RefinementProblem, evaluate
 from .solution import RefinementSolution, make_solution
 from .stripgraph import StripGraph, strip_graph
 
@@ -440,6 +440,7 @@ def min_tjoin(
     radius: float | None = None,
     reduce: bool | str = "auto",
     whole: bool = True,
+    scale: tuple[int, bool] | None = None,
 ) -> tuple[np.ndarray, float, dict]:
     """Minimum T-join of a strip graph with non-negative weights.
 
@@ -454,6 +455,9 @@ def min_tjoin(
         raises :class:`WholeGraph` there instead, for a caller that matches
         the whole graph better its own way (before reducing the graph when
         the first ball of the graph as it is is too dense already).
+    scale : (int, bool), optional
+        ``_integer_scale`` of ``g``'s weights, for a caller that has it already
+        (it sorts all the weights: 0.13 s for 3e6 of them).
 
     Returns
     -------
@@ -478,7 +482,7 @@ def min_tjoin(
     if odd.size == 0:
         info.update(rounds=0, subgraph_nodes=0, odd_nodes=0, scale=1, exact_costs=True)
         return np.empty(0, dtype=np.int64), 0.0, info
-    q, exact = _integer_scale(g.weight, float(g.weight.sum()))
+    q, exact = scale if scale is not None else _integer_scale(g.weight, float(g.weight.sum()))
     max_weight = float(g.weight.max(initial=1.0))
     if backend == "auto":
         fine = q > _AUTO_SCALE and _has_pymatching()
@@ -1183,9 +1187,10 @@ def solve_tjoin(
     start = time.perf_counter()
     g = strip_graph(problem)
     kw = {"localize": localize, "radius": radius, "reduce": reduce}
-    if backend == "auto" and not _integer_scale(g.weight, float(g.weight.sum()))[1]:
+    scale = _integer_scale(g.weight, float(g.weight.sum()))
+    if backend == "auto" and not scale[1]:
         return _solve_bracketed(problem, start, **kw)
-    return _solve_strip_graph(problem, g, start, backend=backend, **kw)
+    return _solve_strip_graph(problem, g, start, backend=backend, scale=scale, **kw)
 
 
 def _solve_strip_graph(
@@ -1236,11 +1241,7 @@ def _solve_bracketed(problem: RefinementProblem, start: float, **kw) -> Refineme
         penalty_value(costs[:, problem.allow_y], _simple_fraction),
         costs,
         solve_at,
-        lambda solution: (
-            make_solution(
-                problem, solution.split, solver="tjoin", seconds=0.0, optimal=False
-            ).objective
-        ),
+        lambda solution: evaluate(problem, solution.split)[0],
         monotone=bool(np.all(costs >= 0)),
     )
     log.debug("bracketed penalties on the grid 1/%d: %s", result.grid, result)
