@@ -147,6 +147,13 @@ def test_penalties_at_the_edges_of_the_integer_weights():
     big = formulate(m, fe[[0, 1], 4], c=123456.789, forbid=fe[[2, 3], 4])
     a, b = solve(big), solve(big, "milp")
     assert a.optimal and a.objective == pytest.approx(b.objective)
+    # An exact scale (1/1000) whose weights pass 2^24: auto takes fusion-blossom; an
+    # explicit PyMatching says why it cannot.
+    fine = formulate(m, fe[[0, 1], 4], c=20000.001, forbid=fe[[2, 3], 4])
+    a, b = solve(fine), solve(fine, "milp")
+    assert a.optimal and a.objective == pytest.approx(b.objective)
+    with pytest.raises(InvalidProblemError, match="beyond PyMatching's weights"):
+        solve(fine, backend="pymatching")
     stable = formulate_stable(grid(4, 4), [0, 5, 9, 17, 30], c=123456.789)
     a, b = solve_stable_tjoin(stable), solve_stable_milp(stable)
     assert a.optimal and a.objective == pytest.approx(b.objective)

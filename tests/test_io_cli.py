@@ -602,6 +602,7 @@ CASES = [
     "not_edge",
     "malformed",
     "negative",
+    "superscript",
     "no_edges_file",
     "empty_s",
     "empty_file",
@@ -637,6 +638,21 @@ def test_cli_bad_input(tmp_path, capsys, case):
     assert stdout == ""
     # Nothing written: no output, no stats, no temporary leftovers.
     assert files_in(tmp_path) == before
+
+
+def test_cli_refuses_an_unknown_output_format_before_the_solve(tmp_path, capsys, monkeypatch):
+    """-o out.txt had been refused only after the refinement was solved."""
+    import fem_adapt.stable
+
+    def no_solve(*args, **kwargs):
+        raise AssertionError("solved before the output format was checked")
+
+    monkeypatch.setattr(fem_adapt.stable, "refine_stable", no_solve)
+    src = tagged_grid(tmp_path / "in.vtu")
+    for name in ("out.txt", "out"):
+        code, _, err = run(capsys, "refine", src, "--split-where", "x > 0", "-o", tmp_path / name)
+        assert code == 2 and "cannot write this file type" in err, err
+    assert files_in(tmp_path) == {"in.vtu"}
 
 
 def test_cli_no_command(capsys):
