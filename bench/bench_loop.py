@@ -31,6 +31,9 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+
+from warm import warm_memory  # noqa: E402
 
 from cases.lshape import make_case  # noqa: E402
 from fem_adapt import apply_refinement, formulate, quad_topology, solve  # noqa: E402
@@ -246,6 +249,7 @@ def main() -> None:
     parser.add_argument("--out", default=str(HERE / "RESULTS_loop.md"))
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
+    print(f"warmed the memory in {warm_memory():.1f} s", flush=True)
     max_el = int(1e5 if args.quick else args.max_elements)
     stable_max = int(min(args.stable_max, max_el))
 

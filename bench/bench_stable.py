@@ -21,6 +21,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # for cases/
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # for warm
+
+from warm import warm_memory
 
 from fem_adapt import formulate, quad_topology, solve
 from fem_adapt.errors import SolverError
@@ -149,6 +152,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=HERE / "RESULTS_stable.md")
     args = ap.parse_args(argv)
     solve(formulate(grid(4, 4), [0], c=1.0), "tjoin")  # warm up imports
+    print(f"warmed the memory in {warm_memory():.1f} s", flush=True)
     rows: list[dict] = []
     sizes = [100, 316] + ([] if args.quick else [1000])
     for n in sizes:

@@ -34,7 +34,8 @@ evaluated by the parent's polynomial, slightly extrapolated.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy.sparse import csr_matrix
@@ -68,12 +69,22 @@ class TransferPlan:
         1 for scalar fields, 2 for ``ElementVector`` fields (DOFs interleaved as
         scikit-fem numbers them: ``dim * scalar_dof + component``).
     nested : (M',) bool array
-        Children on which the transfer is exact.
+        Children on which the transfer is exact (computed when first read: the
+        geometric check costs about a third of a plan, and a loop never asks).
     """
 
     matrix: csr_matrix
     n_components: int
-    nested: np.ndarray
+    # What ``nested`` is computed from: (old mesh, refined mesh, parent, local,
+    # template-nested mask).
+    _nested_from: tuple = field(repr=False)
+
+    @cached_property
+    def nested(self) -> np.ndarray:
+        mesh_old, mesh_new, parent, local, by_template = self._nested_from
+        out = _on_parent_map(mesh_old.p[:, mesh_old.t], mesh_new, parent, local, by_template)
+        out.setflags(write=False)
+        return out
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -383,7 +394,9 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     matrix = csr_matrix((phi.T[mask], cols.T[mask], indptr), shape=(n_new, n_old))
     table = np.zeros(256, dtype=bool)
     table[list(NESTED_TEMPLATES)] = True
-    nested = table[np.asarray(refined.template, dtype=np.int64) & 0xFF]
-    nested = _on_parent_map(corners_old, mesh_new, parent, np.asarray(local), nested)
-    nested.setflags(write=False)
-    return TransferPlan(matrix=matrix, n_components=dim, nested=nested)
+    by_template = table[np.asarray(refined.template, dtype=np.int64) & 0xFF]
+    return TransferPlan(
+        matrix=matrix,
+        n_components=dim,
+        _nested_from=(mesh_old, mesh_new, parent, np.asarray(local), by_template),
+    )
