@@ -65,7 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FemAdaptError, InvalidProblemError
+from .errors import FemAdaptError, InvalidMeshError, InvalidProblemError
 from .topology import QuadTopology, quad_topology
 
 __all__ = ["main", "build_parser"]
@@ -722,13 +722,20 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                         k,
                         int((split & ~must_split).sum()),
                     )
-            report = validate_refinement(
-                refined,
-                reference=mesh,
-                mandatory_pairs=topo.edges[:, must_split].T,
-                y=solution.n_y,
-                subdivision=3 if args.three else 2,
-            )
+            try:
+                report = validate_refinement(
+                    refined,
+                    reference=mesh,
+                    mandatory_pairs=topo.edges[:, must_split].T,
+                    y=solution.n_y,
+                    subdivision=3 if args.three else 2,
+                    history=history,
+                )
+            except InvalidMeshError as e:
+                # The input passed its checks: a refinement failing its own is a bug here.
+                raise OutputCheckFailed(
+                    f"the refined mesh of round {k} fails its check: {e}"
+                ) from e
             _warn_thin(mesh, refined.mesh, report.min_angle_deg, k)
             stats = {
                 "faces": report.faces,
@@ -962,6 +969,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _one_line(text: object) -> str:
     return " ".join(str(text).split())
+
+
+class OutputCheckFailed(RuntimeError):
+    """A refined mesh failed validation: an internal error (exit 1), not bad input."""
 
 
 class _Terminated(BaseException):  # noqa: N818 - a signal, like KeyboardInterrupt

@@ -278,6 +278,7 @@ def _check_mandatory(
     reference_p: np.ndarray | None,
     subdivision: int | None,
     reference_topo: QuadTopology | None = None,
+    history=None,
 ) -> None:
     p = topo.p
     n = topo.n_vertices
@@ -339,9 +340,12 @@ def _check_mandatory(
         return
     if subdivision < 2:
         raise InvalidMeshError(f"subdivision must be >= 2, got {subdivision}")
-    a, b = p[:, pairs[:, 0]], p[:, pairs[:, 1]]
     frac = np.arange(1, subdivision) / subdivision  # (s-1,)
-    expected = a[:, :, None] + (b - a)[:, :, None] * frac  # (2, K, s-1)
+    if history is None or reference_topo is None:
+        a, b = p[:, pairs[:, 0]], p[:, pairs[:, 1]]
+        expected = a[:, :, None] + (b - a)[:, :, None] * frac  # (2, K, s-1)
+    else:
+        expected = _division_points(reference_topo, history, pairs, frac)
     flat = expected.reshape(2, -1)
     diag = float(np.linalg.norm(np.ptp(p, axis=1)))
     dist, _ = cKDTree(p.T).query(flat.T, distance_upper_bound=_POINT_RTOL * max(diag, 1e-300))
@@ -356,6 +360,25 @@ def _check_mandatory(
         )
 
 
+def _division_points(topo: QuadTopology, history, pairs: np.ndarray, frac: np.ndarray):
+    """Where the templates put the points dividing input edges ``pairs`` at ``frac``:
+    through the bilinear map of the ORIGINAL quad of a face holding the edge, at
+    the division of the edge's parametric segment. Off the straight edge where
+    that map is not affine along it (a later round's split of a y-child's edge).
+    Returns (2, K, len(frac))."""
+    from .templates import _bilinear
+
+    e = topo.find_edges(pairs)
+    f = topo.edge_faces[0, e]
+    corner = topo.t[:, f]  # (4, K)
+    param = history.param[:, :, f]  # (2, 4, K)
+    cols = np.arange(f.size)
+    pa = param[:, np.argmax(corner == pairs[:, 0], axis=0), cols]  # (2, K)
+    pb = param[:, np.argmax(corner == pairs[:, 1], axis=0), cols]
+    at = pa[:, None, :] + frac[:, None] * (pb - pa)[:, None, :]  # (2, s-1, K)
+    return _bilinear(history.origin_corners[:, :, f], at[0], at[1]).transpose(0, 2, 1)
+
+
 def validate_refinement(
     refined,
     *,
@@ -364,6 +387,7 @@ def validate_refinement(
     y: int | None = None,
     rtol: float = 1e-12,
     subdivision: int | None = None,
+    history=None,
 ) -> MeshReport:
     """Check a refined mesh and return its statistics.
 
@@ -399,6 +423,13 @@ def validate_refinement(
         Also require output vertices splitting each mandatory edge into this many
         equal parts: 2 for 2-refinement (the midpoint), 3 for 3-refinement. By
         default only "no longer an edge" is checked.
+    history : MeshHistory, optional
+        Of ``reference``, when it is itself a refinement: the templates place
+        new points through the ORIGINAL quads' bilinear maps, so the equal
+        division of an edge is that of its parametric segment, mapped. It lies
+        off the straight edge where the map is not affine along the edge (the
+        edges of y-children of a non-parallelogram quad, split in a later
+        round). Needs ``reference``.
 
     Returns
     -------
@@ -447,6 +478,6 @@ def validate_refinement(
             "or moved the boundary",
         )
     if mandatory_pairs is not None:
-        _check_mandatory(topo, mandatory_pairs, ref_p, subdivision, ref_topo)
+        _check_mandatory(topo, mandatory_pairs, ref_p, subdivision, ref_topo, history)
     logger.debug("validated refinement: %s", report)
     return report

@@ -703,9 +703,13 @@ def test_cli_invalid_refinement_is_not_written(tmp_path, capsys, monkeypatch):
     good = tagged_grid(tmp_path / "good.vtu")
     out = tmp_path / "o.vtu"
     code, _, err = run(capsys, "refine", good, "-o", out, "--split-boundary", "1")
-    assert code == 2
-    assert err.startswith("fem-adapt: error: mandatory edge") and len(err.splitlines()) == 1
-    assert "is not split into 2 equal parts" in err
+    # The input was fine: a refinement failing its check is an internal error.
+    assert code == 1
+    assert err.startswith(
+        "fem-adapt: internal error: OutputCheckFailed: the refined mesh of round 1 fails its "
+        "check: mandatory edge"
+    )
+    assert len(err.splitlines()) == 1 and "is not split into 2 equal parts" in err
     assert not out.exists()
 
 
@@ -953,3 +957,16 @@ def test_tag_names_survive_data_formats(tmp_path, capsys, ext):
     )
     assert code == 0, err
     assert {"bottom", "left"} <= set(read_mesh(second).boundaries)
+
+
+@pytest.mark.parametrize("scheme, rounds", [("--simple", 3), ("--three", 2)])
+def test_cli_later_rounds_on_bilinear_quads(tmp_path, capsys, scheme, rounds):
+    """Later rounds split edges of y-children of the star mesh's bilinear quads,
+    whose points lie off the straight edges; the output check expects them
+    where the templates put them (it refused round 3 before)."""
+    out = tmp_path / "o.vtu"
+    code, _, err = run(
+        capsys, "refine", STAR, "--split-where", "x>0", scheme, "--rounds", str(rounds), "-o", out
+    )
+    assert code == 0, err
+    assert out.exists()

@@ -468,3 +468,30 @@ def test_coordinates_whose_products_overflow_are_refused():
         check_quad_mesh(1e200 * m.p, m.t)
     with pytest.raises(InvalidMeshError, match="rescale"):
         formulate(MeshQuad1(-1e160 * m.p, m.t), [0])
+
+
+def test_split_points_of_later_rounds_follow_the_original_maps():
+    """Three simple rounds on the star mesh (bilinear quads): the third splits
+    edges of y-children, whose points the templates place through the ORIGINAL
+    quad's map, about 1e-7 of the edge's length off the straight edge. With the
+    input's history the check expects them there; on the chord it does not."""
+    from pathlib import Path
+
+    from fem_adapt.io import read_mesh
+    from fem_adapt.templates import apply_refinement
+
+    mesh = read_mesh(Path(__file__).parent / "data" / "star.vtk")
+    history = None
+    for round_ in range(3):
+        topo = quad_topology(mesh.p, mesh.t)
+        mid = topo.p[:, topo.edges].mean(axis=1)
+        split = mid[0] > 0
+        refined = apply_refinement(mesh, solve(formulate(topo, split, c=1.0)), history=history)
+        pairs = topo.edges[:, split].T
+        validate_refinement(
+            refined, reference=mesh, mandatory_pairs=pairs, subdivision=2, history=history
+        )
+        if round_ == 2:
+            with pytest.raises(InvalidMeshError, match="is not split into 2 equal parts"):
+                validate_refinement(refined, reference=mesh, mandatory_pairs=pairs, subdivision=2)
+        mesh, history = refined.mesh, refined.history
