@@ -263,8 +263,10 @@ def _check_folds(topo: QuadTopology) -> None:
     )
 
 
-def _check_close(name: str, got: float, expected: float, rtol: float, hint: str) -> None:
-    if abs(got - expected) > rtol * max(abs(expected), np.finfo(float).tiny):
+def _check_close(
+    name: str, got: float, expected: float, rtol: float, hint: str, atol: float = 0.0
+) -> None:
+    if abs(got - expected) > max(rtol * abs(expected), atol, np.finfo(float).tiny):
         raise InvalidMeshError(
             f"total {name} {got:.17g} differs from the input's {expected:.17g} "
             f"(relative difference {abs(got - expected) / max(abs(expected), 1e-300):.3g} > "
@@ -462,12 +464,18 @@ def validate_refinement(
         ref_p, ref_t = _arrays(reference)
         ref_topo = quad_topology(ref_p, ref_t)
         ref_report = _report(ref_topo, 0)
+        # Far from the origin a new point's coordinates round to eps * |x|: each
+        # such error moves the area by it times the edges at the point, and a
+        # boundary length by it. (A mesh shifted by 1e5 missed rtol 1e-12 so.)
+        rounding = 16.0 * np.finfo(float).eps * float(np.abs(p).max(initial=0.0))
+        lengths = np.hypot(*(p[:, topo.edges[1]] - p[:, topo.edges[0]]))
         _check_close(
             "area",
             report.area,
             ref_report.area,
             rtol,
             "cells overlap, or part of the domain is not covered",
+            atol=rounding * float(lengths.sum()),
         )
         _check_close(
             "boundary length",
@@ -476,6 +484,7 @@ def validate_refinement(
             rtol,
             "the refinement is not conforming (a hanging vertex or a gap between cells) "
             "or moved the boundary",
+            atol=rounding * int(topo.boundary.sum()),
         )
     if mandatory_pairs is not None:
         _check_mandatory(topo, mandatory_pairs, ref_p, subdivision, ref_topo, history)

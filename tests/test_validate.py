@@ -495,3 +495,20 @@ def test_split_points_of_later_rounds_follow_the_original_maps():
             with pytest.raises(InvalidMeshError, match="is not split into 2 equal parts"):
                 validate_refinement(refined, reference=mesh, mandatory_pairs=pairs, subdivision=2)
         mesh, history = refined.mesh, refined.history
+
+
+@pytest.mark.parametrize("offset", [1e5, 1e6, 1e8])
+def test_translated_mesh_far_from_the_origin_validates(offset):
+    """Coordinates near 1e5 round new points to ~1e-11: the area and length
+    checks allow for that instead of reporting overlapping cells."""
+    from pathlib import Path
+
+    from fem_adapt.io import read_mesh
+    from fem_adapt.templates import apply_refinement
+
+    star = read_mesh(Path(__file__).parent / "data" / "star.vtk")
+    mesh = MeshQuad1(star.p + offset, star.t)
+    topo = quad_topology(mesh.p, mesh.t)
+    split = np.ones(topo.n_edges, dtype=bool)
+    refined = apply_refinement(mesh, solve(formulate(topo, split, c=1.0)))
+    validate_refinement(refined, reference=mesh, mandatory_pairs=topo.edges.T, subdivision=2)
