@@ -605,13 +605,24 @@ def _check_distinct_paths(
         named.append(("--stats-json", Path(stats_json)))
     if png:
         named.append(("--png", Path(png)))
-    seen: dict[Path, str] = {Path(input_path).resolve(): "the input mesh"}
+    seen: dict[Path, str] = {}
+    for key in _with_companions(Path(input_path)):
+        seen[key] = "the input mesh" if key == Path(input_path).resolve() else f"the input's {key}"
     for what, path in named:
-        key = path.resolve()
-        if key in seen:
-            raise _UsageError(f"{what} {path} would overwrite {seen[key]}: choose another name")
-        seen[key] = f"{what} {path}"
+        for key in _with_companions(path):
+            if key in seen:
+                raise _UsageError(f"{what} {path} would overwrite {seen[key]}: choose another name")
+            seen[key] = f"{what} {path}" if key == path.resolve() else f"{what}'s {key.name}"
     return named
+
+
+def _with_companions(path: Path) -> list[Path]:
+    """``path`` resolved, and the files a format keeps beside it: XDMF's heavy data
+    goes to ``<stem>.h5`` (meshio's name for it)."""
+    key = path.resolve()
+    if key.suffix.lower() in (".xdmf", ".xmf"):
+        return [key, key.with_suffix(".h5")]
+    return [key]
 
 
 def _cmd_refine(args: argparse.Namespace) -> int:

@@ -970,3 +970,25 @@ def test_cli_later_rounds_on_bilinear_quads(tmp_path, capsys, scheme, rounds):
     )
     assert code == 0, err
     assert out.exists()
+
+
+def test_cli_xdmf_companion_files_are_protected(tmp_path, capsys):
+    """XDMF keeps its data in <stem>.h5: no other output may take that name, for an
+    XDMF output or input (the JSON had overwritten the input's data)."""
+    pytest.importorskip("h5py")
+    out = tmp_path / "b.xdmf"
+    code, _, err = run(
+        capsys, "refine", STAR, "--split-where", "x>0", "-o", out,
+        "--stats-json", tmp_path / "b.h5",
+    )  # fmt: skip
+    assert code == 2 and "would overwrite -o's b.h5" in err
+    assert not out.exists() and not (tmp_path / "b.h5").exists()
+    code, _, err = run(capsys, "refine", STAR, "--split-where", "x>0", "-o", out)
+    assert code == 0, err
+    data = (tmp_path / "b.h5").read_bytes()
+    code, _, err = run(
+        capsys, "refine", out, "--split-where", "x>0", "-o", tmp_path / "c.vtu",
+        "--stats-json", tmp_path / "b.h5",
+    )  # fmt: skip
+    assert code == 2 and "would overwrite the input's" in err
+    assert (tmp_path / "b.h5").read_bytes() == data
