@@ -422,20 +422,18 @@ def _edges_from_file(path: str, topo: QuadTopology) -> np.ndarray:
                 f"{path}:{lineno}: expected two vertex indices (non-negative integers), "
                 f"got {raw.strip()!r}"
             )
+        a, b = int(tokens[0]), int(tokens[1])
+        if max(a, b) >= topo.n_vertices:  # before int64, which a huge index overflows
+            raise InvalidProblemError(
+                f"{path}:{lineno}: vertex index out of range in {[a, b]}: the input mesh "
+                f"has vertices 0..{topo.n_vertices - 1}"
+            )
         rows.append(lineno)
-        numbers.append((int(tokens[0]), int(tokens[1])))
+        numbers.append((a, b))
     if not numbers:
         return np.zeros(0, dtype=np.int64)
     pairs = np.array(numbers, dtype=np.int64)
     lines = np.array(rows)
-    n = topo.n_vertices
-    out = (pairs >= n).any(axis=1)
-    if out.any():
-        i = int(np.flatnonzero(out)[0])
-        raise InvalidProblemError(
-            f"{path}:{lines[i]}: vertex index out of range in {pairs[i].tolist()}: the input "
-            f"mesh has vertices 0..{n - 1} ({int(out.sum())} such lines)"
-        )
     same = pairs[:, 0] == pairs[:, 1]
     idx = topo.find_edges(pairs)
     missing = idx < 0

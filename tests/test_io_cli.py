@@ -545,6 +545,7 @@ def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
         "malformed": "0 1\n\n1 2 3\n",
         "negative": "0 -1\n",
         "superscript": "0 1\n\u00b2 1\n",  # str.isdigit() accepts it, int() does not
+        "huge": "0 1\n99999999999999999999999 1\n",  # beyond int64
     }
     files = {}
     for name, text in edges.items():
@@ -562,6 +563,7 @@ def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
         "duplicate": ([dup, *where], "points 2 and 6 are duplicates"),
         "inverted": ([inverted, *where], "inverted"),
         "edge_range": ([good, "--split-edges", files["range"]], "range.txt:2: vertex index out"),
+        "huge_index": ([good, "--split-edges", files["huge"]], "huge.txt:2: vertex index out"),
         "not_edge": ([good, "--split-edges", files["not_edge"]], "not_edge.txt:3: vertices [0, 6]"),
         "malformed": ([good, "--split-edges", files["malformed"]], "malformed.txt:3: expected two"),
         "negative": ([good, "--split-edges", files["negative"]], "negative.txt:1: expected two"),
@@ -599,6 +601,7 @@ CASES = [
     "duplicate",
     "inverted",
     "edge_range",
+    "huge_index",
     "not_edge",
     "malformed",
     "negative",
