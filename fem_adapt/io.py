@@ -48,6 +48,7 @@ from skfem import MeshQuad1
 
 from .errors import FemAdaptError, InvalidMeshError, InvalidProblemError, MeshReadError
 from .topology import QuadTopology, check_quad_mesh, quad_topology
+from .validate import _check_folds
 
 __all__ = [
     "MeshWriteError",
@@ -416,6 +417,10 @@ def read_mesh(path: str | os.PathLike) -> MeshQuad1:
     try:
         check_quad_mesh(p, t)
         topo = quad_topology(p, t, check=False)
+        # A hanging vertex is no error of the cells themselves: it shows as
+        # boundary edges folding back onto each other (an input refined with
+        # hanging nodes would fail only the output's check, naming output vertices).
+        _check_folds(topo)
     except InvalidMeshError as e:
         raise InvalidMeshError(f"{path}: {e}") from e
 

@@ -537,6 +537,10 @@ def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
     inv_q[1] = inv_q[1, ::-1]
     inverted = write(tmp_path / "inv.vtu", pad3(p), [("quad", inv_q)])
     nm = non_manifold(tmp_path / "nm.vtu")
+    # The right cell split in two, the left one not: vertex 6 hangs on edge (1, 4).
+    hp = np.array([[0, 0], [1, 0], [2, 0], [0, 1], [1, 1], [2, 1], [1, 0.5], [2, 0.5]], float)
+    hq = np.array([[0, 1, 4, 3], [1, 2, 7, 6], [6, 7, 5, 4]])
+    hanging = write(tmp_path / "hanging.vtu", pad3(hp), [("quad", hq)])
     junk = tmp_path / "junk.vtk"
     junk.write_text("# vtk DataFile Version 3.0\nnot really\nASCII\nDATASET POLYHEDRA\n")
     edges = {
@@ -559,6 +563,7 @@ def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
         "triangles": ([tri, *where], "tri.vtu: no quad cells (found 1 triangle)"),
         "mixed": ([mixed, *where], "mixed cell types: 1 quad and 1 triangle"),
         "non_manifold": ([nm, *where], "non-manifold: edge (0, 1) is shared by 3"),
+        "hanging": ([hanging, *where], "hanging.vtu: the mesh is not conforming: vertex 6"),
         "unused": ([unused, *where], "points [6] are used by no cell"),
         "duplicate": ([dup, *where], "points 2 and 6 are duplicates"),
         "inverted": ([inverted, *where], "inverted"),
@@ -600,6 +605,7 @@ CASES = [
     "unused",
     "duplicate",
     "inverted",
+    "hanging",
     "edge_range",
     "huge_index",
     "not_edge",
