@@ -304,10 +304,10 @@ def _history_mismatch(topo: QuadTopology, history) -> tuple[np.ndarray, float]:
         off = np.abs(off, out=off).max(axis=(0, 1))
         corners -= corners.mean(axis=1, keepdims=True)
         radius = np.abs(corners, out=corners).max(axis=(0, 1))
-        bad = np.flatnonzero(off > 0.5 * radius)
+        bad = np.flatnonzero(~(off <= 0.5 * radius))  # NaN too
         if bad.size:
             far.append(lo + bad)
-            worst = max(worst, float(off[bad].max()))
+            worst = max(worst, float(np.nanmax(off[bad], initial=0.0)))
     return (np.concatenate(far) if far else np.zeros(0, dtype=np.int64)), worst
 
 

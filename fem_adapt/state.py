@@ -13,13 +13,16 @@ from pathlib import Path
 import meshio
 import numpy as np
 
-from .errors import InvalidProblemError, MeshReadError
-from .stable import YRegions, find_regions
+from .errors import InvalidProblemError, MeshReadError, _preview
+from .stable import YRegions, _history_mismatch, regions_from_labels
 from .templates import MeshHistory
+from .topology import quad_topology
 
 __all__ = ["state_cell_data", "save_state", "load_state", "saved_state"]
 
 _KEYS = ("origin", "param", "origin_corners", "y_region_id", "y_role")
+# Parametric corners may stray this far outside the unit square (round-off).
+_PARAM_TOL = 1e-9
 
 
 def state_cell_data(history: MeshHistory, regions: YRegions | None) -> dict[str, np.ndarray]:
@@ -111,6 +114,7 @@ def _read_state(path: Path, mesh, required: bool):
     if t_file.shape != mesh.t.shape or not np.array_equal(t_file, mesh.t):
         raise MeshReadError(f"{path}: cells were reordered on reading; state cannot be matched")
     m = mesh.t.shape[1]
+    data = _checked_state(path, data, m)
     history = MeshHistory(
         origin=data["origin"].astype(np.int64).ravel(),
         param=np.asarray(data["param"], dtype=np.float64).reshape(m, 4, 2).transpose(2, 1, 0),
@@ -118,11 +122,99 @@ def _read_state(path: Path, mesh, required: bool):
         .reshape(m, 4, 2)
         .transpose(2, 1, 0),
     )
+    topo = quad_topology(mesh.p, mesh.t, check=False)
+    far, worst = _history_mismatch(topo, history)
+    if far.size:
+        raise MeshReadError(
+            f"{path}: the refinement history does not describe this mesh: cell data 'param' "
+            f"and 'origin_corners' of cells {_preview(far)} map to points up to {worst:.3g} "
+            "away from the cells' corners"
+        )
     region = data["y_region_id"].astype(np.int64).ravel()
     role = data["y_role"].astype(np.int64).ravel()
     faces = np.flatnonzero(region >= 0)
     if faces.size % 3:
         raise MeshReadError(f"{path}: y-region data is inconsistent (not three faces each)")
-    order = faces[np.lexsort((role[faces], region[faces]))]
-    regions = find_regions(mesh.t, order.reshape(-1, 3)) if order.size else YRegions.empty()
+    try:
+        # The corner square A is found from the parametric corners, as for a fresh
+        # round; the stored roles must agree.
+        regions = regions_from_labels(mesh.t, history.param, region)
+    except InvalidProblemError as e:
+        raise MeshReadError(f"{path}: cell data 'y_region_id': {e}") from None
+    _, got = regions.face_role(m)
+    wrong = np.flatnonzero((region >= 0) & (got != role))
+    if wrong.size:
+        c = int(wrong[0])
+        raise MeshReadError(
+            f"{path}: cell data 'y_role' of cells {_preview(wrong)} disagrees with the "
+            f"y-regions' geometry (cell {c}: stored {int(role[c])}, the region gives "
+            f"{int(got[c])})"
+        )
     return history, regions
+
+
+def _checked_state(path: Path, data: dict, m: int) -> dict:
+    """The state arrays, shapes and values checked: finite, integer ids, parametric
+    corners in the unit square, one origin quad per origin id."""
+    shapes = {"origin": (m,), "param": (m, 8), "origin_corners": (m, 8)}
+    shapes.update(y_region_id=(m,), y_role=(m,))
+    out = {}
+    for key, shape in shapes.items():
+        a = np.asarray(data[key])
+        if a.size != int(np.prod(shape)) or not np.issubdtype(a.dtype, np.number):
+            raise MeshReadError(
+                f"{path}: cell data {key!r} must hold {shape[1] if len(shape) > 1 else 1} "
+                f"number(s) per cell, got {a.dtype} of shape {a.shape}"
+            )
+        a = a.reshape(shape).astype(np.float64)
+        bad = ~np.isfinite(a).reshape(m, -1).all(axis=1)
+        if key in ("origin", "y_region_id", "y_role"):
+            bad |= a != np.round(a)
+        if bad.any():
+            c = int(np.flatnonzero(bad)[0])
+            raise MeshReadError(
+                f"{path}: cell data {key!r} of cells {_preview(np.flatnonzero(bad))} is not "
+                f"{'a finite integer' if a.ndim == 1 else 'finite'} (cell {c}: "
+                f"{a[c].tolist() if a.ndim > 1 else a[c]})"
+            )
+        out[key] = a
+    checks = (
+        ("origin", out["origin"] < 0, "a negative origin quad"),
+        ("y_region_id", out["y_region_id"] < -1, "below -1"),
+        ("y_role", (out["y_region_id"] >= 0) & ~np.isin(out["y_role"], (0, 1, 2)), "not 0, 1, 2"),
+        ("param", ((out["param"] < -_PARAM_TOL) | (out["param"] > 1 + _PARAM_TOL)).any(axis=1),
+         "outside the unit square"),
+    )  # fmt: skip
+    for key, bad, what in checks:
+        if bad.any():
+            c = int(np.flatnonzero(bad)[0])
+            raise MeshReadError(
+                f"{path}: cell data {key!r} of cells {_preview(np.flatnonzero(bad))} is {what} "
+                f"(cell {c}: {out[key][c].tolist()})"
+            )
+    # Faces of one origin quad carry its corners: the same eight numbers.
+    origin = out["origin"].astype(np.int64)
+    order = np.argsort(origin, kind="stable")
+    first = np.r_[True, origin[order][1:] != origin[order][:-1]]
+    lead = order[np.maximum.accumulate(np.where(first, np.arange(m), 0))]
+    differ = (out["origin_corners"][order] != out["origin_corners"][lead]).any(axis=1)
+    if differ.any():
+        c = int(order[np.flatnonzero(differ)[0]])
+        raise MeshReadError(
+            f"{path}: cell data 'origin_corners' of cell {c} differs from that of cell "
+            f"{int(lead[np.flatnonzero(differ)[0]])}, though both name origin quad "
+            f"{int(origin[c])}"
+        )
+    # ... and different origin ids, different quads.
+    _, quad = np.unique(out["origin_corners"], axis=0, return_inverse=True)
+    quad = quad.ravel()
+    pairs = np.unique(np.stack([quad, origin], axis=1), axis=0)
+    ids = np.bincount(pairs[:, 0])
+    if np.any(ids > 1):
+        cells = np.flatnonzero(quad == int(np.flatnonzero(ids > 1)[0]))
+        names = np.unique(origin[cells])
+        raise MeshReadError(
+            f"{path}: cell data 'origin' names one origin quad by {names.size} ids "
+            f"({_preview(names)}; cells {_preview(cells)} share its 'origin_corners')"
+        )
+    return out

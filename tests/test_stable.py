@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from hypothesis import strategies as st
 
 from fem_adapt import formulate, mesh_report, quad_topology, solve, validate_refinement
 from fem_adapt.cli import main
+from fem_adapt.errors import MeshReadError
 from fem_adapt.io import read_mesh
 from fem_adapt.meshes import annulus, grid, jittered_grid
 from fem_adapt.solution import relative_gap
@@ -963,3 +965,55 @@ def test_grid_inner_edges_with_new_vertices_are_not_taken_for_old_edges():
     topo = quad_topology(m.p, m.t)
     n = topo.n_vertices
     assert (topo.find_edges(np.array([[0, n], [n + 1, 2], [-1, 0]])) == -1).all()
+
+
+def _two_round_state(tmp_path):
+    mesh = jittered_grid(6, 5, seed=3)
+    history, regions = None, None
+    for k in range(2):
+        topo = quad_topology(mesh.p, mesh.t)
+        mid = topo.p[:, topo.edges].mean(axis=1)
+        split = np.hypot(mid[0] - 0.4, mid[1] - 0.4) < 0.25 / (k + 1)
+        out = refine_stable(mesh, split, c=1.0, history=history, regions=regions)
+        mesh, history, regions = out.mesh, out.history, out.regions
+    path = tmp_path / "state.vtu"
+    save_state(path, mesh, history, regions)
+    return path, regions
+
+
+def _edit_state(src, dst, key, edit):
+    import meshio
+
+    m = meshio.read(src)
+    a = np.array(m.cell_data[key][0], dtype=float)
+    edit(a)
+    m.cell_data[key] = [a]
+    meshio.write(dst, m)
+    return dst
+
+
+@pytest.mark.parametrize(
+    "key, edit, culprit",
+    [
+        ("param", lambda a: a.__setitem__((5, 0), np.nan), "'param' of cells [5] is not finite"),
+        ("param", lambda a: a.__setitem__((5, 2), 1.5), "'param' of cells [5] is outside"),
+        ("origin", lambda a: a.__setitem__(3, -5), "'origin' of cells [3] is a negative"),
+        ("origin", lambda a: a.__setitem__(3, 2.5), "'origin' of cells [3] is not a finite int"),
+        ("origin_corners", lambda a: a.__setitem__((0, 0), a[0, 0] + 9), "'origin_corners' of"),
+        ("y_role", None, "is not 0, 1, 2"),
+        ("y_role", "swap", "'y_role' of cells"),
+    ],
+)
+def test_load_state_refuses_a_damaged_history(tmp_path, key, edit, culprit):
+    """A file whose state arrays were edited is refused, naming the field and the
+    cell, instead of being refined on (NaN and out-of-range values had passed)."""
+    path, regions = _two_round_state(tmp_path)
+    face = int(regions.faces[0, 1])
+    if edit is None:
+        edit = lambda a: a.__setitem__(face, 7)  # noqa: E731
+    elif edit == "swap":  # A and B of one region trade roles
+        a_face = int(regions.faces[0, 0])
+        edit = lambda a: a.__setitem__([a_face, face], a[[face, a_face]])  # noqa: E731
+    bad = _edit_state(path, tmp_path / "bad.vtu", key, edit)
+    with pytest.raises(MeshReadError, match=re.escape(culprit)):
+        load_state(bad)
