@@ -60,6 +60,7 @@ import re
 import signal
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -980,6 +981,20 @@ def _one_line(text: object) -> str:
     return " ".join(str(text).split())
 
 
+def _log_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    from .errors import MissingRegionsWarning
+
+    if issubclass(category, MissingRegionsWarning):
+        # The library's advice names Python calls; say what it means here.
+        n = str(message).split(" ", 1)[0]
+        message = (
+            f"{n} faces of the input are children of earlier y-configurations, but its "
+            "history has no y-regions (it was refined with --simple or --three?): the stable "
+            "rules cannot guard them, so they may be split again and their angles shrink"
+        )
+    logger.warning("%s", _one_line(message))
+
+
 class OutputCheckFailed(RuntimeError):
     """A refined mesh failed validation: an internal error (exit 1), not bad input."""
 
@@ -1030,7 +1045,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         handler.setFormatter(logging.Formatter(f"{PROG}: %(levelname)s: %(message)s"))
         package.addHandler(handler)
         package.setLevel(level)
-        return args.func(args)
+        with warnings.catch_warnings():
+            # Library warnings as one line each through the log, not Python's
+            # "file:line: Category" form with a source line.
+            warnings.showwarning = _log_warning
+            return args.func(args)
     except _UsageError as e:
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_USAGE

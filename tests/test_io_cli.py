@@ -1001,3 +1001,17 @@ def test_cli_xdmf_companion_files_are_protected(tmp_path, capsys):
     )  # fmt: skip
     assert code == 2 and "would overwrite the input's" in err
     assert (tmp_path / "b.h5").read_bytes() == data
+
+
+def test_cli_missing_regions_warning_is_one_log_line(tmp_path, capsys):
+    """A --simple output refined with the stable default: the library's warning
+    comes through the log in CLI terms, not as Python's file:line form."""
+    first = tmp_path / "s.vtu"
+    code, _, err = run(capsys, "refine", STAR, "--split-where", "x>0", "--simple", "-o", first)
+    assert code == 0, err
+    code, _, err = run(capsys, "refine", first, "--split-where", "x>0.5", "-o", tmp_path / "t.vtu")
+    assert code == 0, err
+    lines = [line for line in err.splitlines() if "y-configurations" in line]
+    assert len(lines) == 1 and lines[0].startswith("fem-adapt: WARNING: ")
+    assert "--simple or --three" in lines[0]
+    assert "MissingRegionsWarning" not in err and "formulate_stable(" not in err
