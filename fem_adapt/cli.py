@@ -902,6 +902,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             f"--y-faces {args.y_faces} applies to --simple; the stable refinement (the "
             "default) puts y-configurations into parametric squares only"
         )
+    if not args.out.strip():
+        raise _UsageError("--out needs a directory name, got an empty one")
     case = load_case(args.case, args.element)
     out = Path(args.out)
     try:

@@ -440,6 +440,7 @@ def test_cli_run(tmp_path, capsys):
         (["run", "lshape", "--out", "X", "--element", "Q3"], "invalid choice"),
         (["run", "lshape", "--out", "X", "--theta", "2"], "(0, 1]"),
         (["run", "lshape"], "--out"),
+        (["run", "lshape", "--out", ""], "--out needs a directory name"),
         (["run", "lshape", "--out", "X", "--ratio", "0.5"], "expected a finite number >= 1"),
         (["run", "lshape", "--out", "X", "--uniform", "--stable"], "nothing for --stable"),
         (["run", "lshape", "--out", "X", "--uniform", "--simple"], "nothing for --simple"),
