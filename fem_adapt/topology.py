@@ -100,7 +100,8 @@ def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False)
     used = np.zeros(n, dtype=bool)
     used[t.ravel()] = True
     if not allow_unused and not used.all():
-        raise InvalidMeshError(f"points {_preview(np.flatnonzero(~used))} are used by no cell")
+        # (A point that only vertex or line elements of a file hold is no part of it.)
+        raise InvalidMeshError(f"points {_preview(np.flatnonzero(~used))} are used by no quad")
     # Duplicate points: two distinct indices with identical coordinates.
     order = np.lexsort((p[1], p[0]))
     same = np.all(p[:, order[1:]] == p[:, order[:-1]], axis=0)

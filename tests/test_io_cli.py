@@ -200,7 +200,7 @@ def test_quadratic_quads_are_rejected(tmp_path):
 
 def test_invalid_meshes_name_the_culprit(tmp_path):
     p, q = ccw_grid(2, 1)
-    with pytest.raises(InvalidMeshError, match=r"u.vtu: points \[6\] are used by no cell"):
+    with pytest.raises(InvalidMeshError, match=r"u.vtu: points \[6\] are used by no quad"):
         read_mesh(write(tmp_path / "u.vtu", pad3(np.vstack([p, [9, 9]])), [("quad", q)]))
     dup = np.vstack([p, p[2]])
     q2 = q.copy()
@@ -564,7 +564,7 @@ def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
         "mixed": ([mixed, *where], "mixed cell types: 1 quad and 1 triangle"),
         "non_manifold": ([nm, *where], "non-manifold: edge (0, 1) is shared by 3"),
         "hanging": ([hanging, *where], "hanging.vtu: the mesh is not conforming: vertex 6"),
-        "unused": ([unused, *where], "points [6] are used by no cell"),
+        "unused": ([unused, *where], "points [6] are used by no quad"),
         "duplicate": ([dup, *where], "points 2 and 6 are duplicates"),
         "inverted": ([inverted, *where], "inverted"),
         "edge_range": ([good, "--split-edges", files["range"]], "range.txt:2: vertex index out"),

@@ -333,7 +333,7 @@ def test_non_manifold_edge_is_caught():
 
 def test_unused_point_is_caught():
     p, t = ccw_grid(1, 1)
-    with pytest.raises(InvalidMeshError, match=r"points \[4\] are used by no cell"):
+    with pytest.raises(InvalidMeshError, match=r"points \[4\] are used by no quad"):
         validate_refinement((np.hstack([p, [[5.0], [5.0]]]), t))
 
 
