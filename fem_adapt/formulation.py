@@ -45,18 +45,28 @@ Scheme = Literal["simple", "three"]
 
 
 def as_topology(mesh) -> QuadTopology:
-    """Topology of a ``MeshQuad1``, a ``(p, t)`` pair or a :class:`QuadTopology`."""
+    """Topology of a ``MeshQuad1``, a ``(p, t)`` pair or a :class:`QuadTopology`.
+
+    Meshes and pairs are checked (:func:`~fem_adapt.topology.check_quad_mesh`, and
+    no hanging vertex); a topology is taken as it is.
+    """
     if isinstance(mesh, QuadTopology):
         return mesh
     if isinstance(mesh, tuple) and len(mesh) == 2:
-        return quad_topology(*mesh)
-    p = getattr(mesh, "p", None)
-    t = getattr(mesh, "t", None)
-    if p is None or t is None:
-        raise InvalidProblemError(
-            f"expected a MeshQuad1, a (p, t) pair or a QuadTopology, got {type(mesh).__name__}"
-        )
-    return quad_topology(p, t)
+        p, t = mesh
+    else:
+        p = getattr(mesh, "p", None)
+        t = getattr(mesh, "t", None)
+        if p is None or t is None:
+            raise InvalidProblemError(
+                f"expected a MeshQuad1, a (p, t) pair or a QuadTopology, got {type(mesh).__name__}"
+            )
+    from .validate import _check_folds  # validate builds on this module's neighbours
+
+    topo = quad_topology(p, t)
+    # A hanging vertex passes the cells' own checks; the refinement would keep it.
+    _check_folds(topo)
+    return topo
 
 
 @dataclass(frozen=True, eq=False)

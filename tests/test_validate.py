@@ -512,3 +512,14 @@ def test_translated_mesh_far_from_the_origin_validates(offset):
     split = np.ones(topo.n_edges, dtype=bool)
     refined = apply_refinement(mesh, solve(formulate(topo, split, c=1.0)))
     validate_refinement(refined, reference=mesh, mandatory_pairs=topo.edges.T, subdivision=2)
+
+
+def test_formulate_refuses_an_input_with_a_hanging_vertex():
+    """The right cell is split in two, the left one not: vertex 6 hangs on edge
+    (1, 4). The cells pass their own checks; the input check names the vertex."""
+    p = np.array([[0, 0], [1, 0], [2, 0], [0, 1], [1, 1], [2, 1], [1, 0.5], [2, 0.5]], float).T
+    t = np.array([[0, 1, 4, 3], [1, 2, 7, 6], [6, 7, 5, 4]]).T
+    with pytest.raises(InvalidMeshError, match=r"vertex 6 at \(1, 0.5\) hangs on edge \(1, 4\)"):
+        formulate((p, t), [0])
+    with pytest.raises(InvalidMeshError, match="hangs on edge"):
+        formulate(MeshQuad1(p, t), [0])
