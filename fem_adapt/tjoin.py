@@ -491,12 +491,8 @@ def min_tjoin(
         backend = "pymatching" if fine and fits else "fusion-blossom"
         info["backend"] = backend
     match = _match_fusion if backend == "fusion-blossom" else _match_pymatching
-    if backend == "pymatching" and q * max_weight > _PYMATCHING_MAX_WEIGHT:
-        raise InvalidProblemError(
-            f"a cost of {max_weight:g} at the integer scale {q} is beyond PyMatching's "
-            f"weights (at most {_PYMATCHING_MAX_WEIGHT}): use backend 'auto' or "
-            "'fusion-blossom', or solver 'milp'"
-        )
+    if backend == "pymatching":
+        q = _pymatching_scale(q, exact, max_weight)
     if 2 * q * max_weight > _MAX_EDGE_WEIGHT:
         # fusion-blossom takes 32-bit weights (it raised OverflowError); PyMatching
         # would round the unit splits away next to such a weight.
@@ -535,6 +531,8 @@ def min_tjoin(
     group = np.arange(g.u.size, dtype=np.int64)
     if reduce:
         g, group, forced, forced_weight = _reduce(g)
+        if backend == "pymatching":  # a run of edges became one edge of their sum
+            q = _pymatching_scale(q, exact, float(g.weight.max(initial=1.0)))
     odd = np.flatnonzero(g.odd)
     info.update(reduced_nodes=g.n_nodes, reduced_edges=int(g.u.size))
     if odd.size == 0:
@@ -604,6 +602,24 @@ def min_tjoin(
 
 class _FusionPanic(Exception):
     """fusion-blossom panicked (a Rust panic surfaces as a BaseException)."""
+
+
+def _pymatching_scale(q: int, exact: bool, max_weight: float) -> int:
+    """The integer scale for PyMatching, whose weights stop at 2^24 - 1.
+
+    Rounded costs (``exact`` False: nothing is proved with them anyway) take the
+    finest power of two that fits; exact ones that do not fit raise (zero
+    weights, which fusion-blossom cannot take, leave no other backend).
+    """
+    if q * max_weight <= _PYMATCHING_MAX_WEIGHT:
+        return q
+    if not exact:
+        return 1 << max(0, int(np.floor(np.log2(_PYMATCHING_MAX_WEIGHT / max_weight))))
+    raise InvalidProblemError(
+        f"a cost of {max_weight:g} at the integer scale {q} is beyond PyMatching's "
+        f"weights (at most {_PYMATCHING_MAX_WEIGHT}): use backend 'fusion-blossom' if "
+        "no weight is zero, costs with a smaller common denominator, or solver 'milp'"
+    )
 
 
 def fresh_tjoin(g: StripGraph, weight: np.ndarray, odd: np.ndarray, backend: str = "auto"):

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fem_adapt import formulate, solve
+from fem_adapt import formulate, quad_topology, solve
 from fem_adapt.costgrid import GRIDS, penalty_value, solve_bracketed
 from fem_adapt.meshes import grid, jittered_grid
 from fem_adapt.stable import formulate_stable, refine_stable, solve_stable_milp, solve_stable_tjoin
@@ -171,3 +171,39 @@ def test_an_irrational_penalty_nothing_pays_is_no_obstacle_to_the_proof():
     problem = formulate_stable(grid(2, 2), [0], c=np.pi, no_y=np.ones(4, dtype=bool))
     a = solve_stable_tjoin(problem)
     assert a.optimal and a.objective == 3.0
+
+
+@pytest.mark.parametrize("seed", [1667, 1892])
+def test_stable_with_several_inexact_penalties_is_solved_unproved(seed):
+    """Per-face c in {2, e, pi}: no single penalty to bracket, so the search runs on
+    rounded weights (2^20 scale). Zero weights (opening edges at c = 2) send its
+    matchings to PyMatching, whose 2^24 limit the scale passed (a typed error, or
+    PyMatching's own ValueError once runs of edges were merged): the rounded
+    scale now shrinks to fit. The result is a true refinement, optimal in these
+    cases, and not claimed proved."""
+    import warnings
+
+    from fem_adapt.stable import evaluate_stable
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 7))
+    mesh = grid(n, n)
+    topo = quad_topology(mesh.p, mesh.t)
+    out = refine_stable(mesh, np.flatnonzero(rng.random(topo.n_edges) < 0.15), c=1.0)
+    t2 = quad_topology(out.mesh.p, out.mesh.t)
+    c = np.where(rng.random(t2.n_faces) < 0.5, np.pi, np.e)
+    c[out.regions.faces[:, 0]] = 2.0
+    no_y = rng.random(t2.n_faces) < rng.uniform(0.2, 0.9)
+    s1 = np.flatnonzero(rng.random(t2.n_edges) < rng.uniform(0.02, 0.2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        problem = formulate_stable(
+            out.mesh, s1, c=c, history=out.history, regions=out.regions, no_y=no_y
+        )
+    fast = solve_stable_tjoin(problem)
+    best = solve_stable_milp(problem, time_limit=30)
+    assert best.optimal
+    assert not fast.optimal and fast.bound == -np.inf
+    cost, _ = evaluate_stable(problem, fast.split, fast.opened, fast.grid_x)
+    assert cost == pytest.approx(fast.objective)
+    assert fast.objective == pytest.approx(best.objective)
