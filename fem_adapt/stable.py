@@ -1098,7 +1098,9 @@ class _Search:
             l1, l2 = long_pos[:, 0], long_pos[:, 1]
             ok = (root_state == FREE) & (l1 >= 0) & (l2 >= 0) & ((cost == 0) | (lam >= 0))
             ends = np.zeros((r, 2), dtype=np.int64)
-            for k, e in enumerate((l1, l2)):
+            if g.u.size == 0:  # every edge fixed: nothing to reduce
+                ok[:] = False
+            for k, e in enumerate((l1, l2) if ok.any() else ()):
                 ee = np.maximum(e, 0)
                 # The end of a long edge away from its region's pair.
                 own = (g.u[ee] == rbase + 8) | (g.u[ee] == rbase + 9)
@@ -1576,6 +1578,18 @@ def solve_stable_tjoin(
         when both agree (:mod:`fem_adapt.costgrid`); ``info["bracket_grid"]``
         says which grid did.
     """
+    for name, value, least in (
+        ("node_limit", node_limit, 1),
+        ("root_iterations", root_iterations, 1),  # every node solves one relaxation
+        ("node_iterations", node_iterations, 1),
+        ("slack_iterations", slack_iterations, 0),
+        ("max_branch", max_branch, 1),
+        ("repair_every", repair_every, 0),
+    ):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            raise InvalidProblemError(f"{name} must be an integer >= {least}, got {value!r}")
+    if not time_limit > 0:
+        raise InvalidProblemError(f"time_limit must be positive, got {time_limit!r}")
     options = {
         "node_limit": node_limit,
         "root_iterations": root_iterations,

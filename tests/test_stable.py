@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from fem_adapt import formulate, mesh_report, quad_topology, solve, validate_refinement
 from fem_adapt.cli import main
-from fem_adapt.errors import MeshReadError
+from fem_adapt.errors import InfeasibleRefinementError, InvalidProblemError, MeshReadError
 from fem_adapt.io import read_mesh
 from fem_adapt.meshes import annulus, grid, jittered_grid
 from fem_adapt.solution import relative_gap
@@ -1017,3 +1017,43 @@ def test_load_state_refuses_a_damaged_history(tmp_path, key, edit, culprit):
     bad = _edit_state(path, tmp_path / "bad.vtu", key, edit)
     with pytest.raises(MeshReadError, match=re.escape(culprit)):
         load_state(bad)
+
+
+@pytest.mark.parametrize(
+    "option, value",
+    [
+        ("root_iterations", 0),
+        ("node_iterations", 0),
+        ("node_limit", 0),
+        ("max_branch", 0),
+        ("slack_iterations", -1),
+        ("repair_every", 1.5),
+        ("time_limit", 0.0),
+    ],
+)
+def test_stable_tjoin_options_are_checked(option, value):
+    """Zero Lagrangian steps had crashed deep inside (AttributeError on None)."""
+    problem = formulate_stable(grid(4, 4), [5, 9], c=1.0)
+    with pytest.raises(InvalidProblemError, match=option):
+        solve_stable_tjoin(problem, **{option: value})
+
+
+@pytest.mark.parametrize("c", [1.0, 0.0])
+def test_stable_infeasible_with_every_edge_fixed(c):
+    """Every edge outside a region mandatory, the region frozen: no refinement.
+    With c = 0 the search graph had no edge left and raised IndexError."""
+    mesh = grid(4, 4)
+    topo = quad_topology(mesh.p, mesh.t)
+    out = refine_stable(mesh, topo.face_edges[:2, 5], c=1.0)
+    t2 = quad_topology(out.mesh.p, out.mesh.t)
+    region_edges = out.regions.edges(t2)
+    split = np.ones(t2.n_edges, dtype=bool)
+    split[region_edges.ravel()] = False
+    problem = formulate_stable(
+        out.mesh, split, c=c, history=out.history, regions=out.regions,
+        forbid=region_edges[:, :2].ravel(),
+    )  # fmt: skip
+    with pytest.raises(InfeasibleRefinementError):
+        solve_stable_milp(problem)
+    with pytest.raises(InfeasibleRefinementError):
+        solve_stable_tjoin(problem)
