@@ -5,7 +5,8 @@ the guest has never used costs up to 8 s per GB (measured: 8.5 s for a fresh
 1 GB array, then 0.2 s for the next one). A benchmark round that reaches a
 new memory peak pays that on whichever stage allocates first, which is noise,
 not the code's cost. Touching (and releasing) most of the free memory once at
-the start moves that cost out of every timing.
+the start moves that part of it out of every timing. (It is not all of it:
+with the warm-up, 1e6-face rounds still varied by 2x from run to run.)
 """
 
 from __future__ import annotations
