@@ -286,12 +286,14 @@ _CHECK_CHUNK = 1 << 14
 cache (0.14 to 0.19 s at 5e5 faces, against 0.2 to 0.32 s in one pass)."""
 
 
-def _history_mismatch(topo: QuadTopology, history) -> tuple[np.ndarray, float]:
+def _history_mismatch(topo, history, rtol: float = 0.5) -> tuple[np.ndarray, float]:
     """Faces whose parametric corners, mapped through their origin quads, land more
-    than half the face's radius from their own corners, and the largest distance.
+    than ``rtol`` times the face's radius from their own corners, and the largest
+    distance (NaN where a value is not finite).
 
-    They land on them up to the small drift of vertices placed in bilinear cells;
-    a history of another mesh with as many faces lands elsewhere.
+    They land on them up to round-off (4e-13 of the radius measured over five
+    mixed rounds); a history of another mesh with as many faces lands elsewhere.
+    ``topo`` needs ``p``, ``t`` and ``n_faces`` only.
     """
     from .templates import _bilinear
 
@@ -304,10 +306,12 @@ def _history_mismatch(topo: QuadTopology, history) -> tuple[np.ndarray, float]:
         off = np.abs(off, out=off).max(axis=(0, 1))
         corners -= corners.mean(axis=1, keepdims=True)
         radius = np.abs(corners, out=corners).max(axis=(0, 1))
-        bad = np.flatnonzero(~(off <= 0.5 * radius))  # NaN too
+        bad = np.flatnonzero(~(off <= rtol * radius))  # NaN too
         if bad.size:
             far.append(lo + bad)
-            worst = max(worst, float(np.nanmax(off[bad], initial=0.0)))
+            # np.max keeps a NaN: a non-finite history says so in the message.
+            most = float(np.max(off[bad]))
+            worst = np.nan if np.isnan(most) or np.isnan(worst) else max(worst, most)
     return (np.concatenate(far) if far else np.zeros(0, dtype=np.int64)), worst
 
 
@@ -330,6 +334,11 @@ def _check_state(topo: QuadTopology, history, regions: YRegions) -> None:
                 f"history describes {n} faces, the mesh has {m}: it belongs to another mesh"
             )
         far, worst = _history_mismatch(topo, history)
+        if far.size and np.isnan(worst):
+            raise InvalidProblemError(
+                f"history is not finite: the parametric or origin corners of faces "
+                f"{_preview(far)} hold NaN or infinity"
+            )
         if far.size:
             raise InvalidProblemError(
                 f"history does not describe this mesh: the parametric corners of faces "

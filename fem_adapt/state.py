@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from types import SimpleNamespace
 
 import meshio
 import numpy as np
@@ -16,13 +17,14 @@ import numpy as np
 from .errors import InvalidProblemError, MeshReadError, _preview
 from .stable import YRegions, _history_mismatch, regions_from_labels
 from .templates import MeshHistory
-from .topology import quad_topology
 
 __all__ = ["state_cell_data", "save_state", "load_state", "saved_state"]
 
 _KEYS = ("origin", "param", "origin_corners", "y_region_id", "y_role")
 # Parametric corners may stray this far outside the unit square (round-off).
 _PARAM_TOL = 1e-9
+# How far (relative to a face's radius) a saved history may map off its corners.
+_HISTORY_RTOL = 1e-6
 
 
 def state_cell_data(history: MeshHistory, regions: YRegions | None) -> dict[str, np.ndarray]:
@@ -122,8 +124,11 @@ def _read_state(path: Path, mesh, required: bool):
         .reshape(m, 4, 2)
         .transpose(2, 1, 0),
     )
-    topo = quad_topology(mesh.p, mesh.t, check=False)
-    far, worst = _history_mismatch(topo, history)
+    # A saved history maps onto its mesh to round-off (4e-13 of a face's radius
+    # over five mixed rounds); a looser test let edited corners through, and the
+    # output check, which trusts the history, then agreed with them.
+    cells = SimpleNamespace(p=mesh.p, t=mesh.t, n_faces=m)
+    far, worst = _history_mismatch(cells, history, rtol=_HISTORY_RTOL)
     if far.size:
         raise MeshReadError(
             f"{path}: the refinement history does not describe this mesh: cell data 'param' "
@@ -205,16 +210,16 @@ def _checked_state(path: Path, data: dict, m: int) -> dict:
             f"{int(lead[np.flatnonzero(differ)[0]])}, though both name origin quad "
             f"{int(origin[c])}"
         )
-    # ... and different origin ids, different quads.
-    _, quad = np.unique(out["origin_corners"], axis=0, return_inverse=True)
-    quad = quad.ravel()
-    pairs = np.unique(np.stack([quad, origin], axis=1), axis=0)
-    ids = np.bincount(pairs[:, 0])
-    if np.any(ids > 1):
-        cells = np.flatnonzero(quad == int(np.flatnonzero(ids > 1)[0]))
-        names = np.unique(origin[cells])
+    # ... and different origin ids, different quads (one row per id: few of them).
+    heads = order[first]
+    _, once, seen = np.unique(
+        out["origin_corners"][heads], axis=0, return_index=True, return_counts=True
+    )
+    if np.any(seen > 1):
+        twin = out["origin_corners"][heads[once[np.flatnonzero(seen > 1)[0]]]]
+        cells = heads[(out["origin_corners"][heads] == twin).all(axis=1)]
         raise MeshReadError(
-            f"{path}: cell data 'origin' names one origin quad by {names.size} ids "
-            f"({_preview(names)}; cells {_preview(cells)} share its 'origin_corners')"
+            f"{path}: cell data 'origin' names one origin quad by {cells.size} ids "
+            f"({_preview(origin[cells])}; cells {_preview(cells)} share its 'origin_corners')"
         )
     return out

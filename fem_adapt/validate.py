@@ -266,11 +266,19 @@ def _check_folds(topo: QuadTopology) -> None:
 def _check_close(
     name: str, got: float, expected: float, rtol: float, hint: str, atol: float = 0.0
 ) -> None:
-    if abs(got - expected) > max(rtol * abs(expected), atol, np.finfo(float).tiny):
+    allowed = max(rtol * abs(expected), atol, np.finfo(float).tiny)
+    if abs(got - expected) > allowed:
         raise InvalidMeshError(
-            f"total {name} {got:.17g} differs from the input's {expected:.17g} "
-            f"(relative difference {abs(got - expected) / max(abs(expected), 1e-300):.3g} > "
-            f"rtol {rtol:g}): {hint}"
+            f"total {name} {got:.17g} differs from the input's {expected:.17g} by "
+            f"{abs(got - expected):.3g} (relative "
+            f"{abs(got - expected) / max(abs(expected), 1e-300):.3g}; "
+            f"allowed {allowed:.3g}: rtol {rtol:g}"
+            + (
+                f", or the rounding of coordinates this far from the origin, {atol:.3g}"
+                if atol
+                else ""
+            )
+            + f"): {hint}"
         )
 
 
@@ -464,18 +472,18 @@ def validate_refinement(
         ref_p, ref_t = _arrays(reference)
         ref_topo = quad_topology(ref_p, ref_t)
         ref_report = _report(ref_topo, 0)
-        # Far from the origin a new point's coordinates round to eps * |x|: each
-        # such error moves the area by it times the edges at the point, and a
-        # boundary length by it. (A mesh shifted by 1e5 missed rtol 1e-12 so.)
+        # Far from the origin a new point's coordinates round to eps * |x|. Inner
+        # points move no total area (both sides share them); a boundary point's
+        # error moves it by the error times its boundary edges, and the boundary
+        # length by the error. (A mesh shifted by 1e5 missed rtol 1e-12 so.)
         rounding = 16.0 * np.finfo(float).eps * float(np.abs(p).max(initial=0.0))
-        lengths = np.hypot(*(p[:, topo.edges[1]] - p[:, topo.edges[0]]))
         _check_close(
             "area",
             report.area,
             ref_report.area,
             rtol,
             "cells overlap, or part of the domain is not covered",
-            atol=rounding * float(lengths.sum()),
+            atol=2.0 * rounding * report.boundary_length,
         )
         _check_close(
             "boundary length",

@@ -997,6 +997,13 @@ def _edit_state(src, dst, key, edit):
     [
         ("param", lambda a: a.__setitem__((5, 0), np.nan), "'param' of cells [5] is not finite"),
         ("param", lambda a: a.__setitem__((5, 2), 1.5), "'param' of cells [5] is outside"),
+        # A corner moved by a fifth of its face, still inside the unit square.
+        (
+            "param",
+            lambda a: a.__setitem__((5, 2), 0.8 * a[5, 2] + 0.2 * a[5, 0]),
+            "history does not describe this mesh: cell data 'param' and 'origin_corners' "
+            "of cells [5]",
+        ),
         ("origin", lambda a: a.__setitem__(3, -5), "'origin' of cells [3] is a negative"),
         ("origin", lambda a: a.__setitem__(3, 2.5), "'origin' of cells [3] is not a finite int"),
         ("origin_corners", lambda a: a.__setitem__((0, 0), a[0, 0] + 9), "'origin_corners' of"),

@@ -523,3 +523,20 @@ def test_formulate_refuses_an_input_with_a_hanging_vertex():
         formulate((p, t), [0])
     with pytest.raises(InvalidMeshError, match="hangs on edge"):
         formulate(MeshQuad1(p, t), [0])
+
+
+def test_far_from_the_origin_a_moved_boundary_point_is_still_caught():
+    """The rounding allowance far from the origin counts the boundary only: a new
+    boundary point pushed out by 1e-6 (1e5 times its rounding) fails."""
+    from fem_adapt.templates import apply_refinement
+
+    base = grid(32, 32)
+    mesh = MeshQuad1(base.p + 1e5, base.t)
+    topo = quad_topology(mesh.p, mesh.t)
+    refined = apply_refinement(mesh, solve(formulate(topo, np.ones(topo.n_edges, bool), c=1.0)))
+    validate_refinement(refined, reference=mesh)
+    p = refined.mesh.p.copy()
+    bottom = np.flatnonzero((p[1] == 1e5) & (np.arange(p.shape[1]) >= mesh.p.shape[1]))
+    p[1, bottom[3]] -= 1e-6
+    with pytest.raises(InvalidMeshError, match="total area"):
+        validate_refinement((p, refined.mesh.t), reference=mesh)
