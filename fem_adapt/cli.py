@@ -423,10 +423,14 @@ def _edges_from_file(path: str, topo: QuadTopology) -> np.ndarray:
                 f"{path}:{lineno}: expected two vertex indices (non-negative integers), "
                 f"got {raw.strip()!r}"
             )
-        a, b = int(tokens[0]), int(tokens[1])
-        if max(a, b) >= topo.n_vertices:  # before int64, which a huge index overflows
+        # Beyond int64 (and beyond Python's 4300-digit int() limit): out of range.
+        a, b = (int(tok) if len(tok) <= 18 else topo.n_vertices for tok in tokens)
+        if max(a, b) >= topo.n_vertices:
+            shown = " ".join(
+                tok if len(tok) <= 24 else f"{tok[:12]}...({len(tok)} digits)" for tok in tokens
+            )
             raise InvalidProblemError(
-                f"{path}:{lineno}: vertex index out of range in {[a, b]}: the input mesh "
+                f"{path}:{lineno}: vertex index out of range in '{shown}': the input mesh "
                 f"has vertices 0..{topo.n_vertices - 1}"
             )
         rows.append(lineno)

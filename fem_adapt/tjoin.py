@@ -613,7 +613,7 @@ def _pymatching_scale(q: int, exact: bool, max_weight: float) -> int:
     """
     if q * max_weight <= _PYMATCHING_MAX_WEIGHT:
         return q
-    if not exact:
+    if not exact and max_weight <= _PYMATCHING_MAX_WEIGHT:
         return 1 << max(0, int(np.floor(np.log2(_PYMATCHING_MAX_WEIGHT / max_weight))))
     raise InvalidProblemError(
         f"a cost of {max_weight:g} at the integer scale {q} is beyond PyMatching's "

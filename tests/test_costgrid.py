@@ -154,6 +154,12 @@ def test_penalties_at_the_edges_of_the_integer_weights():
     assert a.optimal and a.objective == pytest.approx(b.objective)
     with pytest.raises(InvalidProblemError, match="beyond PyMatching's weights"):
         solve(fine, backend="pymatching")
+    # Rounded weights shrink their scale to fit PyMatching, but not below 1: a
+    # cost beyond 2^24 itself is a typed error too (PyMatching's ValueError had
+    # escaped).
+    huge = formulate(grid(6, 6), [0, 7, 20], c=2e7 + 0.5)
+    with pytest.raises(InvalidProblemError, match="beyond PyMatching's weights"):
+        solve(huge, backend="pymatching")
     stable = formulate_stable(grid(4, 4), [0, 5, 9, 17, 30], c=123456.789)
     a, b = solve_stable_tjoin(stable), solve_stable_milp(stable)
     assert a.optimal and a.objective == pytest.approx(b.objective)

@@ -550,6 +550,7 @@ def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
         "negative": "0 -1\n",
         "superscript": "0 1\n\u00b2 1\n",  # str.isdigit() accepts it, int() does not
         "huge": "0 1\n99999999999999999999999 1\n",  # beyond int64
+        "giant": "0 " + "9" * 5000 + "\n",  # beyond Python's 4300-digit int()
     }
     files = {}
     for name, text in edges.items():
@@ -569,6 +570,7 @@ def bad_cases(tmp_path: Path) -> dict[str, tuple[list, str]]:
         "inverted": ([inverted, *where], "inverted"),
         "edge_range": ([good, "--split-edges", files["range"]], "range.txt:2: vertex index out"),
         "huge_index": ([good, "--split-edges", files["huge"]], "huge.txt:2: vertex index out"),
+        "giant_index": ([good, "--split-edges", files["giant"]], "(5000 digits)"),
         "not_edge": ([good, "--split-edges", files["not_edge"]], "not_edge.txt:3: vertices [0, 6]"),
         "malformed": ([good, "--split-edges", files["malformed"]], "malformed.txt:3: expected two"),
         "negative": ([good, "--split-edges", files["negative"]], "negative.txt:1: expected two"),
@@ -608,6 +610,7 @@ CASES = [
     "hanging",
     "edge_range",
     "huge_index",
+    "giant_index",
     "not_edge",
     "malformed",
     "negative",
