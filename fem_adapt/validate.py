@@ -370,6 +370,27 @@ def _check_mandatory(
         )
 
 
+def _check_history(history, ref_topo: QuadTopology | None) -> None:
+    """``history`` must be the reference mesh's: one entry per cell, mapping onto
+    its corners (else a division check would blame the refinement)."""
+    from .stable import _history_mismatch
+
+    if ref_topo is None:
+        raise InvalidMeshError("history describes the reference mesh: pass reference= with it")
+    n = getattr(history, "n_faces", None)
+    if n != ref_topo.n_faces:
+        raise InvalidMeshError(
+            f"history describes {n} cells, the reference mesh has {ref_topo.n_faces}: pass "
+            "the history the reference mesh was refined with (not the output's)"
+        )
+    far, worst = _history_mismatch(ref_topo, history, rtol=1e-6)
+    if far.size:
+        raise InvalidMeshError(
+            f"history does not describe the reference mesh: cells {_preview(far)} map to "
+            f"points up to {worst:.3g} away from their corners"
+        )
+
+
 def _division_points(topo: QuadTopology, history, pairs: np.ndarray, frac: np.ndarray):
     """Where the templates put the points dividing input edges ``pairs`` at ``frac``:
     through the bilinear map of the ORIGINAL quad of a face holding the edge, at
@@ -494,6 +515,8 @@ def validate_refinement(
             "or moved the boundary",
             atol=rounding * int(topo.boundary.sum()),
         )
+    if history is not None:
+        _check_history(history, ref_topo)
     if mandatory_pairs is not None:
         _check_mandatory(topo, mandatory_pairs, ref_p, subdivision, ref_topo, history)
     logger.debug("validated refinement: %s", report)

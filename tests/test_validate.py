@@ -494,6 +494,12 @@ def test_split_points_of_later_rounds_follow_the_original_maps():
         if round_ == 2:
             with pytest.raises(InvalidMeshError, match="is not split into 2 equal parts"):
                 validate_refinement(refined, reference=mesh, mandatory_pairs=pairs, subdivision=2)
+            # The output's history instead of the input's: named, not blamed on the mesh.
+            with pytest.raises(InvalidMeshError, match="the reference mesh has"):
+                validate_refinement(
+                    refined, reference=mesh, mandatory_pairs=pairs, subdivision=2,
+                    history=refined.history,
+                )  # fmt: skip
         mesh, history = refined.mesh, refined.history
 
 
