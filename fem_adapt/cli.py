@@ -609,7 +609,7 @@ def _check_distinct_paths(
     if png:
         named.append(("--png", Path(png)))
     seen: dict[Path, str] = {}
-    for key in _with_companions(Path(input_path)):
+    for key in _with_companions(Path(input_path), read=True):
         seen[key] = "the input mesh" if key == Path(input_path).resolve() else f"the input's {key}"
     for what, path in named:
         for key in _with_companions(path):
@@ -619,13 +619,19 @@ def _check_distinct_paths(
     return named
 
 
-def _with_companions(path: Path) -> list[Path]:
+def _with_companions(path: Path, read: bool = False) -> list[Path]:
     """``path`` resolved, and the files a format keeps beside it: XDMF's heavy data
-    goes to ``<stem>.h5`` (meshio's name for it)."""
+    goes to ``<stem>.h5`` (meshio's name for it); with ``read``, also every HDF5
+    file the XDMF text refers to (another writer may have named it otherwise)."""
     key = path.resolve()
-    if key.suffix.lower() in (".xdmf", ".xmf"):
-        return [key, key.with_suffix(".h5")]
-    return [key]
+    if key.suffix.lower() not in (".xdmf", ".xmf"):
+        return [key]
+    out = [key, key.with_suffix(".h5")]
+    if read and key.is_file() and key.stat().st_size < 2**24:
+        text = key.read_text(encoding="utf-8", errors="replace")
+        for name in set(re.findall(r"([^\s<>\"':]+\.h5):", text)):
+            out.append((key.parent / name).resolve())
+    return out
 
 
 def _cmd_refine(args: argparse.Namespace) -> int:

@@ -1018,3 +1018,18 @@ def test_cli_missing_regions_warning_is_one_log_line(tmp_path, capsys):
     assert len(lines) == 1 and lines[0].startswith("fem-adapt: WARNING: ")
     assert "--simple or --three" in lines[0]
     assert "MissingRegionsWarning" not in err and "formulate_stable(" not in err
+
+
+def test_cli_xdmf_input_data_under_another_name_is_protected(tmp_path, capsys):
+    """An XDMF input whose data file is not <its stem>.h5 (renamed after writing):
+    the data file it refers to counts among the input's files."""
+    pytest.importorskip("h5py")
+    data = tmp_path / "data.xdmf"
+    code, _, err = run(capsys, "refine", STAR, "--split-where", "x>0", "-o", data)
+    assert code == 0, err
+    moved = tmp_path / "in.xdmf"
+    data.rename(moved)  # in.xdmf still refers to data.h5
+    before = (tmp_path / "data.h5").read_bytes()
+    code, _, err = run(capsys, "refine", moved, "--split-where", "x>0", "-o", data)
+    assert code == 2 and "would overwrite the input's" in err and "data.h5" in err
+    assert (tmp_path / "data.h5").read_bytes() == before
