@@ -30,6 +30,7 @@ import numpy as np
 
 from .errors import InfeasibleRefinementError, InvalidProblemError, _preview
 from .topology import QuadTopology, quad_topology
+from .validate import _check_folds
 
 __all__ = [
     "RefinementProblem",
@@ -61,8 +62,6 @@ def as_topology(mesh) -> QuadTopology:
             raise InvalidProblemError(
                 f"expected a MeshQuad1, a (p, t) pair or a QuadTopology, got {type(mesh).__name__}"
             )
-    from .validate import _check_folds  # validate builds on this module's neighbours
-
     topo = quad_topology(p, t)
     # A hanging vertex passes the cells' own checks; the refinement would keep it.
     _check_folds(topo)

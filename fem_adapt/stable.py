@@ -286,6 +286,11 @@ _CHECK_CHUNK = 1 << 14
 cache (0.14 to 0.19 s at 5e5 faces, against 0.2 to 0.32 s in one pass)."""
 
 
+#: How far (relative to a face's radius) a history known to be its mesh's (read
+#: from a file, or passed as the reference's) may map off the corners: round-off.
+HISTORY_RTOL = 1e-6
+
+
 def _history_mismatch(topo, history, rtol: float = 0.5) -> tuple[np.ndarray, float]:
     """Faces whose parametric corners, mapped through their origin quads, land more
     than ``rtol`` times the face's radius from their own corners, and the largest

@@ -15,7 +15,7 @@ import meshio
 import numpy as np
 
 from .errors import InvalidProblemError, MeshReadError, _preview
-from .stable import YRegions, _history_mismatch, regions_from_labels
+from .stable import HISTORY_RTOL, YRegions, _history_mismatch, regions_from_labels
 from .templates import MeshHistory
 
 __all__ = ["state_cell_data", "save_state", "load_state", "saved_state"]
@@ -23,8 +23,6 @@ __all__ = ["state_cell_data", "save_state", "load_state", "saved_state"]
 _KEYS = ("origin", "param", "origin_corners", "y_region_id", "y_role")
 # Parametric corners may stray this far outside the unit square (round-off).
 _PARAM_TOL = 1e-9
-# How far (relative to a face's radius) a saved history may map off its corners.
-_HISTORY_RTOL = 1e-6
 
 
 def state_cell_data(history: MeshHistory, regions: YRegions | None) -> dict[str, np.ndarray]:
@@ -128,7 +126,7 @@ def _read_state(path: Path, mesh, required: bool):
     # over five mixed rounds); a looser test let edited corners through, and the
     # output check, which trusts the history, then agreed with them.
     cells = SimpleNamespace(p=mesh.p, t=mesh.t, n_faces=m)
-    far, worst = _history_mismatch(cells, history, rtol=_HISTORY_RTOL)
+    far, worst = _history_mismatch(cells, history, rtol=HISTORY_RTOL)
     if far.size:
         raise MeshReadError(
             f"{path}: the refinement history does not describe this mesh: cell data 'param' "
@@ -161,8 +159,13 @@ def _read_state(path: Path, mesh, required: bool):
 def _checked_state(path: Path, data: dict, m: int) -> dict:
     """The state arrays, shapes and values checked: finite, integer ids, parametric
     corners in the unit square, one origin quad per origin id."""
-    shapes = {"origin": (m,), "param": (m, 8), "origin_corners": (m, 8)}
-    shapes.update(y_region_id=(m,), y_role=(m,))
+    shapes = {
+        "origin": (m,),
+        "param": (m, 8),
+        "origin_corners": (m, 8),
+        "y_region_id": (m,),
+        "y_role": (m,),
+    }
     out = {}
     for key, shape in shapes.items():
         a = np.asarray(data[key])

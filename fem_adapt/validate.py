@@ -351,7 +351,7 @@ def _check_mandatory(
     if subdivision < 2:
         raise InvalidMeshError(f"subdivision must be >= 2, got {subdivision}")
     frac = np.arange(1, subdivision) / subdivision  # (s-1,)
-    if history is None or reference_topo is None:
+    if history is None:  # (with one, _check_history required the reference)
         a, b = p[:, pairs[:, 0]], p[:, pairs[:, 1]]
         expected = a[:, :, None] + (b - a)[:, :, None] * frac  # (2, K, s-1)
     else:
@@ -373,7 +373,7 @@ def _check_mandatory(
 def _check_history(history, ref_topo: QuadTopology | None) -> None:
     """``history`` must be the reference mesh's: one entry per cell, mapping onto
     its corners (else a division check would blame the refinement)."""
-    from .stable import _history_mismatch
+    from .stable import HISTORY_RTOL, _history_mismatch
 
     if ref_topo is None:
         raise InvalidMeshError("history describes the reference mesh: pass reference= with it")
@@ -383,7 +383,7 @@ def _check_history(history, ref_topo: QuadTopology | None) -> None:
             f"history describes {n} cells, the reference mesh has {ref_topo.n_faces}: pass "
             "the history the reference mesh was refined with (not the output's)"
         )
-    far, worst = _history_mismatch(ref_topo, history, rtol=1e-6)
+    far, worst = _history_mismatch(ref_topo, history, rtol=HISTORY_RTOL)
     if far.size:
         raise InvalidMeshError(
             f"history does not describe the reference mesh: cells {_preview(far)} map to "
