@@ -53,7 +53,7 @@ from .errors import (
 from .formulation import RefinementProblem, _index_mask, formulate, indicators, snap_noise
 from .milp import RowBuilder
 from .solution import relative_gap, solution_summary
-from .stripgraph import TURN, StripGraph
+from .stripgraph import TURN, StripGraph, flip_parity
 from .tjoin import (
     TJoinCache,
     WholeGraph,
@@ -1231,8 +1231,7 @@ class _Search:
             now[e[e >= 0]] = True  # an edge may be long for two regions: once
             e = np.flatnonzero(now)
             weight[e] = np.inf
-            ends = np.concatenate([g.u[e], g.v[e]])
-            odd ^= np.bincount(ends, minlength=g.n_nodes) % 2 == 1
+            flip_parity(odd, g.u[e], g.v[e])
             odd[g.boundary_node] = False
         mandatory = problem.base.mandatory.copy()
         if (state == OPEN).any():  # the root's opened regions too

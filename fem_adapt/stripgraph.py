@@ -15,7 +15,7 @@ import numpy as np
 
 from .formulation import RefinementProblem
 
-__all__ = ["StripGraph", "strip_graph", "TURN", "STOP"]
+__all__ = ["StripGraph", "strip_graph", "flip_parity", "TURN", "STOP"]
 
 #: ``label`` of a turn edge (a y-configuration, cost ``c``).
 TURN = -1
@@ -68,6 +68,19 @@ class StripGraph:
     @property
     def boundary_node(self) -> int:
         return self.n_nodes - 1
+
+
+def flip_parity(odd: np.ndarray, *ends: np.ndarray) -> np.ndarray:
+    """Flip ``odd`` (in place) at every node once per occurrence in ``ends``.
+
+    The parity change of taking the edges with those ends. An XOR at the few
+    ends, not a count over all nodes: a ``bincount`` with ``minlength`` of a
+    million nodes cost 5 to 20 ms per relaxation on a 7.9e5-quad round.
+    Returns ``odd``.
+    """
+    for e in ends:
+        np.bitwise_xor.at(odd, e, True)
+    return odd
 
 
 def strip_graph(problem: RefinementProblem) -> StripGraph:

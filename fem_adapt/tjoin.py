@@ -30,7 +30,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError
 from .formulation import RefinementProblem, evaluate
 from .solution import RefinementSolution, make_solution
-from .stripgraph import StripGraph, strip_graph
+from .stripgraph import StripGraph, flip_parity, strip_graph
 
 __all__ = ["solve_tjoin", "min_tjoin", "BACKENDS", "TJoinSession", "TJoinCache"]
 
@@ -228,8 +228,7 @@ def _reduce(g: StripGraph) -> tuple[StripGraph, np.ndarray, np.ndarray, float]:
             take = (leaf & odd)[u] | (leaf & odd)[v]
             taken = np.flatnonzero(take)
             forced_weight += float(w[taken].sum())
-            flips = np.bincount(u[taken], minlength=n) + np.bincount(v[taken], minlength=n)
-            odd ^= flips % 2 == 1
+            flip_parity(odd, u[taken], v[taken])
             odd[free] = False
             keep_only(~(take | leaf[u] | leaf[v]), take)
             deg = _edge_degrees(n, u, v)
@@ -632,8 +631,7 @@ def fresh_tjoin(g: StripGraph, weight: np.ndarray, odd: np.ndarray, backend: str
     neg = np.flatnonzero(weight < 0)
     odd = odd.copy()
     if neg.size:  # taken by default; the matching may drop them at |w|
-        ends = np.concatenate([g.u[neg], g.v[neg]])
-        odd ^= np.bincount(ends, minlength=g.n_nodes) % 2 == 1
+        flip_parity(odd, g.u[neg], g.v[neg])
         weight = np.abs(weight)
     odd[g.boundary_node] = False
     keep = np.flatnonzero(np.isfinite(weight))
@@ -852,10 +850,7 @@ class TJoinSession:
         neg = weight < 0
         odd = odd.copy()
         if neg.any():
-            flips = np.bincount(g.u[neg], minlength=g.n_nodes) + np.bincount(
-                g.v[neg], minlength=g.n_nodes
-            )
-            odd ^= flips % 2 == 1
+            flip_parity(odd, g.u[neg], g.v[neg])
             weight = np.abs(weight)
         odd[b_node] = False
         odd_nodes = np.flatnonzero(odd)
@@ -932,9 +927,15 @@ class TJoinCache:
     A Lagrangian step or a branch changes the weights and T of a few regions
     only, so only the components holding a change are matched again: each large
     one in a :class:`TJoinSession` of its own, kept for the next time it
-    changes, and the small ones together in one matching. The others keep
-    their previous T-join. A solve with ``near`` may re-solve a large one only
-    around its changes (:meth:`_near`), which the next exact solve undoes.
+    changes, and the small ones together in one more session, kept as well:
+    it holds the small components live at its first solve, and each solve
+    gives it T only in those that changed (the matching never crosses between
+    components, whose exits to the boundary are vertices of their own), so
+    that no solve pays for building a matching of the small ones again. A
+    small component outside it that changes is matched in a part of its own,
+    as before. The others keep their previous T-join. A solve with ``near``
+    may re-solve a large one only around its changes (:meth:`_near`), which
+    the next exact solve undoes.
 
     Parameters
     ----------
@@ -982,6 +983,9 @@ class TJoinCache:
         self.solves = 0
         self.builds = 0
         self._local = np.zeros(n, dtype=np.int64)  # scratch: graph node -> part node
+        # The small components' session: (edges, nodes, session, member mask over
+        # components, component of each edge, of each node)
+        self._small: tuple | None = None
 
     def seed(self, weight: np.ndarray, odd: np.ndarray, used: np.ndarray) -> None:
         """Start from a known minimum T-join ``used`` of ``weight`` and T = ``odd``."""
@@ -1016,6 +1020,21 @@ class TJoinCache:
         )
         self.builds += 1
         return edges, nodes, TJoinSession(sub, self.q, localize=localize)
+
+    def _small_solve(self, inside: np.ndarray, weight: np.ndarray, odd: np.ndarray) -> tuple:
+        """Match the kept small components ``inside`` (a component mask) again.
+
+        The session sees T only there; elsewhere its weights are made
+        non-negative, so that no default-taken negative edge puts T back.
+        Returns ``(edges, nodes, None, used)`` for those components.
+        """
+        edges, nodes, session, _, edge_comp, node_comp = self._small
+        e_in = inside[edge_comp]
+        n_in = inside[node_comp]
+        w = weight[edges]
+        w = np.where(e_in, w, np.abs(w))
+        used = session.solve(w, odd[nodes] & n_in)
+        return edges[e_in], nodes[n_in], None, used[e_in]
 
     def _near(self, c: int, weight: np.ndarray, odd: np.ndarray, radius: float) -> np.ndarray:
         """A T-join of component ``c`` that re-solves only around what changed.
@@ -1052,8 +1071,7 @@ class TJoinCache:
         inside = np.isfinite(dist)
         inside[b] = True  # the boundary node is free anyway
         kept = prev_used & ~(inside[sub.u] & inside[sub.v])
-        ends = np.concatenate([sub.u[kept], sub.v[kept]])
-        target = t ^ (np.bincount(ends, minlength=sub.n_nodes) % 2 == 1)
+        target = flip_parity(t, sub.u[kept], sub.v[kept])  # t: a copy (fancy index)
         target[b] = False
         return session.solve(w, target) ^ kept
 
@@ -1106,8 +1124,21 @@ class TJoinCache:
             built[c] = self._part(one, weight, odd, localize=False)
             parts.append(built[c])
         small = changed & (self.size < self.large)
+        small_kept = None
         if small.any():
-            parts.append(self._part(small, weight, odd))
+            if self._small is None:
+                members = live & (self.size < self.large)
+                members[self.comp[g.boundary_node]] = False
+                edges, nodes, session = self._part(members, weight, odd, localize=False)
+                node_comp = self.comp[nodes]
+                node_comp[-1] = self.comp[g.boundary_node]  # never a member
+                self._small = (edges, nodes, session, members, self.edge_comp[edges], node_comp)
+            members = self._small[3]
+            inside = small & members
+            if inside.any():
+                small_kept = self._small_solve(inside, weight, odd)
+            if (small & ~members).any():
+                parts.append(self._part(small & ~members, weight, odd))
         log.debug(
             "tjoin cache: %d changed components, %d nodes (%d near), %d builds so far",
             ids.size,
@@ -1117,6 +1148,9 @@ class TJoinCache:
         )
         # All parts first: a part that cannot be matched leaves the cache as it was.
         joins = [session.solve(weight[edges], odd[nodes]) for edges, nodes, session in parts]
+        if small_kept is not None:
+            parts.append(small_kept[:3])
+            joins.append(small_kept[3])
         near_joins = [self._near(c, weight, odd, near) for c in nearby]
         pw, pt, pu = self._proved
         for (edges, nodes, _), used in zip(parts, joins, strict=True):
