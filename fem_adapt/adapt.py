@@ -126,11 +126,16 @@ class AdaptError(FemAdaptError, RuntimeError):
     stage : str
         One of ``solve``, ``error``, ``estimate``, ``mark``, ``refine``,
         ``validate``, ``transfer``, ``write``, ``resume``.
+    internal : bool
+        Whether the failure is a bug rather than bad input: a stage raised an
+        exception that is no :class:`~fem_adapt.errors.FemAdaptError`, or a
+        refined mesh failed its validation (the CLI exits 1 for these, 2 else).
     """
 
-    def __init__(self, message: str, *, round: int, stage: str):
+    def __init__(self, message: str, *, round: int, stage: str, internal: bool = False):
         self.round = int(round)
         self.stage = stage
+        self.internal = bool(internal)
         super().__init__(f"round {self.round}, stage {stage}: {message}")
 
 
@@ -601,11 +606,12 @@ def _timed(row: dict, column: str, k: int, stage: str, fn, *args, **kwargs):
     except AdaptError:
         raise
     except FemAdaptError as e:
-        raise AdaptError(str(e), round=k, stage=stage) from e
+        # The refinement's own output failing its check is a bug, not bad input.
+        raise AdaptError(str(e), round=k, stage=stage, internal=stage == "validate") from e
     except (KeyboardInterrupt, SystemExit, MemoryError):
         raise
     except Exception as e:
-        raise AdaptError(f"{type(e).__name__}: {e}", round=k, stage=stage) from e
+        raise AdaptError(f"{type(e).__name__}: {e}", round=k, stage=stage, internal=True) from e
     row[column] = row.get(column, 0.0) + time.perf_counter() - start
     return result
 
@@ -667,13 +673,14 @@ def _estimate(estimate_fn, solution, k: int, row: dict) -> Indicators:
             round=k,
             stage="estimate",
         )
-    if not (np.all(np.isfinite(eta)) and np.all(eta >= 0)):
-        raise AdaptError(
-            f"the estimator returned {int((~(np.isfinite(eta) & (eta >= 0))).sum())} "
-            "negative or non-finite indicators",
-            round=k,
-            stage="estimate",
-        )
+    for what, values in (("indicators", eta), ("directional indicators", directional)):
+        bad = ~(np.isfinite(values) & (values >= 0))
+        if bad.any():
+            raise AdaptError(
+                f"the estimator returned {int(bad.sum())} negative or non-finite {what}",
+                round=k,
+                stage="estimate",
+            )
     row["estimate"] = float(np.sqrt(np.sum(eta**2)))
     error = row.get("error")
     row["efficiency"] = row["estimate"] / error if error else None

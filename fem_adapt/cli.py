@@ -1066,6 +1066,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_USAGE
     except FemAdaptError as e:
+        if getattr(e, "internal", False):  # a stage of `run` failed by a bug
+            if args is not None and getattr(args, "verbose", 0):
+                logger.exception("internal error")
+            print(f"{PROG}: internal error: {_one_line(e)}", file=sys.stderr)
+            return EXIT_INTERNAL
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -524,8 +524,16 @@ def _split_like(term: np.ndarray, parts: np.ndarray) -> np.ndarray:
     return share * term
 
 
+def _element_name(elem) -> str:
+    if isinstance(elem, ElementVector):
+        return f"ElementVector({type(elem.elem).__name__})"
+    return type(elem).__name__
+
+
 def _check_solution(solution) -> None:
-    """``solution.u`` has one value per DOF of ``solution.basis``."""
+    """The estimators' input, checked in one place: ``solution.u`` is finite with
+    one value per DOF of ``solution.basis``, whose element is one the
+    estimators support and the one the solution's problem solves with."""
     basis = getattr(solution, "basis", None)
     n = getattr(basis, "N", None)
     u = np.asarray(getattr(solution, "u", None))
@@ -533,6 +541,21 @@ def _check_solution(solution) -> None:
         raise InvalidProblemError(
             f"solution.u has shape {u.shape}, expected ({n},): one value per DOF of solution.basis"
         )
+    _scalar_name(basis.elem)
+    bad = np.flatnonzero(~np.isfinite(u))
+    if bad.size:
+        raise InvalidProblemError(
+            f"solution.u is not finite: DOF {bad[0]} is {u[bad[0]]} ({bad.size} such DOFs)"
+        )
+    problem = _problem(solution)
+    element_of = getattr(problem, "skfem_element", None)
+    if callable(element_of):
+        expected, got = _element_name(element_of()), _element_name(basis.elem)
+        if expected != got:
+            raise InvalidProblemError(
+                f"solution.basis has {got}, but its problem ({type(problem).__name__}) "
+                f"solves with {expected}"
+            )
 
 
 def _degree(basis) -> int:
@@ -652,6 +675,7 @@ def edge_flux(solution) -> np.ndarray:
     quantity the paper thresholds in its roof example (Figure 12). Interior
     edges average the two sides. Indexed like ``mesh.facets``.
     """
+    _check_solution(solution)
     problem = _problem(solution)
     basis, u = solution.basis, solution.u
     mesh = basis.mesh

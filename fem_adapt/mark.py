@@ -160,12 +160,13 @@ def element_edges(
     direction : (M,) int8 array
         -1 unmarked, 0 or 1 one direction, 2 both.
     """
-    if not hasattr(mesh, "t2f"):
+    t2f = getattr(mesh, "t2f", None)
+    if t2f is None or np.shape(t2f)[0] != 4:
+        cells = "no t2f" if t2f is None else f"t2f of shape {np.shape(t2f)}"
         raise InvalidProblemError(
-            "element_edges expects a skfem MeshQuad1 (it reads mesh.t2f), got "
-            f"{type(mesh).__name__}"
+            "element_edges expects a skfem MeshQuad1 (quads: t2f of shape (4, M)), got "
+            f"{type(mesh).__name__} with {cells}"
         )
-    t2f = mesh.t2f
     m = t2f.shape[1]
     elements = np.asarray(elements, dtype=bool)
     if elements.shape != (m,):
@@ -179,7 +180,13 @@ def element_edges(
             raise InvalidProblemError(
                 f"directional indicators must have shape (2, {m}), got {d.shape}"
             )
-        if ratio < 1:
+        bad = np.flatnonzero(~np.isfinite(d).all(axis=0) | (d < 0).any(axis=0))
+        if bad.size:
+            raise InvalidProblemError(
+                f"directional indicators must be finite and >= 0, got {d[:, bad[0]].tolist()} "
+                f"at element {bad[0]} ({bad.size} such elements)"
+            )
+        if not ratio >= 1:  # NaN too
             raise InvalidProblemError(f"ratio must be >= 1, got {ratio}")
         along0 = (d[0] >= ratio * d[1]) & (d[0] > 0)
         along1 = (d[1] >= ratio * d[0]) & (d[1] > 0)

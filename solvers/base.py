@@ -211,6 +211,11 @@ def element_coefficient(mesh: MeshQuad1, value: Coefficient, name: str) -> np.nd
     if callable(value):
         centre = mesh.p[:, mesh.t].mean(axis=1)
         out = np.asarray(value(centre[0], centre[1]), dtype=np.float64)
+        if out.shape not in ((), (m,)):
+            raise InvalidProblemError(
+                f"{name}(x, y) must give one value per element, shape ({m},) (or a number), "
+                f"got shape {out.shape}"
+            )
         out = np.broadcast_to(out, (m,)).copy()
     else:
         out = np.full(m, float(value))
@@ -246,15 +251,26 @@ def zero_traction(x: np.ndarray) -> np.ndarray:
     return np.zeros(x.shape)
 
 
-def evaluate_data(g, x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """Evaluate data ``g`` (a number, a tuple of numbers or ``g(x, y)``) on points ``x``."""
+def evaluate_data(g, x: np.ndarray, shape: tuple[int, ...], name: str = "data") -> np.ndarray:
+    """Evaluate data ``g`` (a number, a tuple of numbers or ``g(x, y)``) on points ``x``.
+
+    The value must broadcast to ``shape``; else an :class:`InvalidProblemError`
+    names ``name`` with the shapes expected and got.
+    """
     if callable(g):
         value = np.asarray(g(x[0], x[1]), dtype=np.float64)
     else:
         value = np.asarray(g, dtype=np.float64)
         if value.ndim == 1:  # a constant vector: one entry per component
             value = value.reshape((-1,) + (1,) * (x.ndim - 1))
-    return np.broadcast_to(value, shape)
+    try:
+        return np.broadcast_to(value, shape)
+    except ValueError:
+        what = f"{name}(x, y)" if callable(g) else name
+        raise InvalidProblemError(
+            f"{what} must give values of shape {tuple(shape)} on points of shape "
+            f"{tuple(x.shape)}, got shape {value.shape}"
+        ) from None
 
 
 def linear_solve(

@@ -117,7 +117,7 @@ class Elasticity:
         out = []
         for name, g in self.traction.items():
             facets = boundary_facets(mesh, (name,), "traction")
-            out.append((facets, lambda x, g=g: evaluate_data(g, x, x.shape)))
+            out.append((facets, lambda x, g=g: evaluate_data(g, x, x.shape, "traction")))
         return out
 
     def solve(self, mesh: MeshQuad1) -> FESolution:
@@ -132,7 +132,7 @@ class Elasticity:
                 mu=np.repeat(mu[:, None], nq, axis=1),
             )
             xq = np.asarray(basis.global_coordinates())
-            b = asm(_load, basis, f=evaluate_data(self.body_force, xq, xq.shape))
+            b = asm(_load, basis, f=evaluate_data(self.body_force, xq, xq.shape, "body_force"))
             b = add_facet_loads(b, mesh, basis.elem, _load, self.neumann(mesh))
             u = np.zeros(basis.N)
             fixed = self._supports(mesh, basis, u)
@@ -194,7 +194,7 @@ class Elasticity:
                 if g is None:
                     continue
                 ids = np.asarray(dofs.all(f"u^{c + 1}"), dtype=np.int64)
-                u[ids] = evaluate_data(g, basis.doflocs[:, ids], (len(ids),))
+                u[ids] = evaluate_data(g, basis.doflocs[:, ids], (len(ids),), "supports")
                 fixed.append(ids)
         if not fixed:
             raise InvalidProblemError("the supports fix no degree of freedom")
@@ -216,7 +216,7 @@ class Elasticity:
     def residual(self, mesh, tind, x, grad, hess):
         lam, mu = self.parameters(mesh)
         lam, mu = lam[tind][:, None], mu[tind][:, None]
-        f = evaluate_data(self.body_force, x, x.shape)
+        f = evaluate_data(self.body_force, x, x.shape, "body_force")
         # div sigma_i = mu laplace(u_i) + (lam + mu) d_i div(u), Lame constant per element.
         lap = hess[:, 0, 0] + hess[:, 1, 1]  # (2, n, q)
         grad_div = hess[0, 0] + hess[1, 1]  # row i: d_i d_0 u_0 + d_i d_1 u_1

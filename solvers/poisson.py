@@ -100,7 +100,7 @@ class Poisson:
         out = []
         for name, g in self.neumann_data.items():
             facets = boundary_facets(mesh, (name,), "neumann_data")
-            out.append((facets, lambda x, g=g: evaluate_data(g, x, x.shape[1:])))
+            out.append((facets, lambda x, g=g: evaluate_data(g, x, x.shape[1:], "neumann_data")))
         return out
 
     def flux_boundary(self, mesh: MeshQuad1) -> list[tuple[np.ndarray, Callable, None]]:
@@ -125,13 +125,13 @@ class Poisson:
             kappa = np.repeat(self.coefficient(mesh)[:, None], nq, axis=1)
             a = asm(_diffusion, basis, kappa=kappa)
             xq = np.asarray(basis.global_coordinates())
-            b = asm(_load, basis, f=evaluate_data(self.source, xq, xq.shape[1:]))
+            b = asm(_load, basis, f=evaluate_data(self.source, xq, xq.shape[1:], "source"))
             b = add_facet_loads(b, mesh, basis.elem, _load, self.neumann(mesh))
             u = np.zeros(basis.N)
             dirichlet = self._dirichlet_dofs(mesh, basis)
             if self.dirichlet is not None and len(dirichlet):
                 u[dirichlet] = evaluate_data(
-                    self.dirichlet, basis.doflocs[:, dirichlet], (len(dirichlet),)
+                    self.dirichlet, basis.doflocs[:, dirichlet], (len(dirichlet),), "dirichlet"
                 )
             if len(dirichlet):
                 solve_condensed(a, b, u, dirichlet, basis, self.linear_solver)
@@ -150,7 +150,7 @@ class Poisson:
 
     def residual(self, mesh, tind, x, grad, hess):
         kappa = self.coefficient(mesh)[tind][:, None]
-        f = evaluate_data(self.source, x, x.shape[1:])
+        f = evaluate_data(self.source, x, x.shape[1:], "source")
         # kappa is constant on each element, so div(kappa grad u) = kappa laplace(u).
         return f + kappa * (hess[0, 0] + hess[1, 1])
 

@@ -341,14 +341,55 @@ def test_invalid_refined_mesh(case):
     with pytest.raises(AdaptError, match=r"round 1, stage validate") as info:
         adapt(case.problem, case.mesh, rounds=4, refine=broken)
     assert info.value.stage == "validate"
+    assert info.value.internal  # the refinement's own output: a bug, not bad input
 
 
 def test_refine_failure(case):
     def failing(mesh, split, history, round):
         raise ValueError("no luck")
 
-    with pytest.raises(AdaptError, match=r"round 0, stage refine: ValueError: no luck"):
+    with pytest.raises(AdaptError, match=r"round 0, stage refine: ValueError: no luck") as info:
         adapt(case.problem, case.mesh, rounds=2, refine=failing)
+    assert info.value.internal
+
+
+def test_directional_indicators_are_checked(case):
+    """NaN or negative directional parts had been taken, and marked isotropically."""
+    for bad in (np.nan, -1.0):
+
+        def estimator(solution, bad=bad):
+            m = solution.basis.mesh.t.shape[1]
+            directional = np.ones((2, m))
+            directional[1, 3] = bad
+            return Indicators(eta=np.ones(m), directional=directional)
+
+        with pytest.raises(AdaptError, match=r"round 0, stage estimate: .*1 negative or non-f"):
+            adapt(case.problem, case.mesh, rounds=2, estimator=estimator)
+
+
+@pytest.mark.parametrize(
+    ("stage", "patched", "fail"),
+    [
+        ("transfer", "transfer_plan", IndexError("list index out of range")),
+        ("validate", "validate_refinement", None),
+    ],
+)
+def test_cli_run_reports_bugs_as_internal_errors(
+    tmp_path, capsys, monkeypatch, stage, patched, fail
+):
+    """A bug inside a stage, or a refined mesh failing its check, exits 1, not 2."""
+    import fem_adapt.adapt as adapt_module
+    from fem_adapt.errors import InvalidMeshError
+
+    def broken(*args, **kwargs):
+        raise fail if fail is not None else InvalidMeshError("cell 7 is inverted")
+
+    monkeypatch.setattr(adapt_module, patched, broken)
+    out = tmp_path / "o"
+    assert main(["run", "lshape", "--out", str(out), "--rounds", "3", "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert err[0].startswith(f"fem-adapt: internal error: round 0, stage {stage}: ")
 
 
 # ---------------------------------------------------------------------------

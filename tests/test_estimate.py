@@ -228,6 +228,34 @@ def test_estimators_refuse_a_field_of_the_wrong_length(estimator):
             estimator(bad)
 
 
+@pytest.mark.parametrize(
+    "estimator", [residual_estimator, kelly_estimator, zz_estimator, edge_flux]
+)
+def test_estimators_check_their_input_in_one_place(estimator):
+    """NaN in u had given NaN indicators; a short u, an unsupported element or a
+    basis that is not the problem's had raised from deep inside numpy."""
+    import dataclasses
+
+    from skfem import ElementTriP1, MeshTri
+
+    solution = Poisson(element="Q1").solve(grid(4, 4))
+    nan = solution.u.copy()
+    nan[3] = np.nan
+    with pytest.raises(InvalidProblemError, match=r"not finite: DOF 3 is nan \(1 such"):
+        estimator(dataclasses.replace(solution, u=nan))
+    with pytest.raises(InvalidProblemError, match=r"shape \(24,\), expected \(25,\)"):
+        estimator(dataclasses.replace(solution, u=solution.u[:-1]))
+    elastic = dataclasses.replace(solution, problem=Elasticity(supports={"left": "fixed"}))
+    with pytest.raises(
+        InvalidProblemError, match=r"has ElementQuad1, but .* solves with ElementVector\(Elem"
+    ):
+        estimator(elastic)
+    tri = CellBasis(MeshTri(), ElementTriP1())
+    triangles = dataclasses.replace(solution, basis=tri, u=np.zeros(tri.N))
+    with pytest.raises(InvalidProblemError, match="support ElementQuad1 .* got ElementTriP1"):
+        estimator(triangles)
+
+
 def _energy_error_by_cell(solution, exact_grad, kappa) -> np.ndarray:
     """``int_K kappa |grad(u - u_h)|^2`` per cell, by a fine quadrature."""
     fine = CellBasis(solution.mesh, solution.basis.elem, intorder=8)

@@ -134,6 +134,14 @@ def test_poisson_errors(y_mesh):
         Poisson(neumann_data={"nope": 1.0}).solve(y_mesh)
     with pytest.raises(InvalidProblemError, match="kappa must be > 0"):
         Poisson(kappa=-1.0).solve(y_mesh)
+    # Data of the wrong shape had raised numpy's broadcast error, naming nothing.
+    m = y_mesh.t.shape[1]
+    with pytest.raises(
+        InvalidProblemError, match=rf"kappa\(x, y\) .* \({m},\) .* got shape \(3,\)"
+    ):
+        Poisson(kappa=lambda x, y: np.ones(3)).solve(y_mesh)
+    with pytest.raises(InvalidProblemError, match=r"source\(x, y\) must give .* got shape \(3,\)"):
+        Poisson(source=lambda x, y: np.ones(3)).solve(y_mesh)
 
 
 def test_singular_system_is_a_solve_error():
@@ -238,6 +246,8 @@ def test_elasticity_errors(y_mesh):
         Elasticity(nu=0.5, supports={"left": "fixed"})
     with pytest.raises(InvalidProblemError, match="'fixed', 'x', 'y'"):
         Elasticity(supports={"left": "z"}).solve(y_mesh)
+    with pytest.raises(InvalidProblemError, match=r"body_force must give .* got shape \(3, 1, 1\)"):
+        Elasticity(supports={"left": "fixed"}, body_force=(1.0, 2.0, 3.0)).solve(y_mesh)
 
 
 def test_poisson_error_is_the_energy_norm():

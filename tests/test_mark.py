@@ -67,6 +67,27 @@ def mesh():
     return jittered_grid(5, 4, seed=4)
 
 
+def test_directional_indicators_ratio_and_cells_are_checked(mesh):
+    """NaN or negative directional parts, ratio NaN and triangles had passed or
+    raised numpy's IndexError."""
+    from skfem import MeshTri
+
+    m = mesh.t.shape[1]
+    marked = np.ones(m, dtype=bool)
+    for bad in (np.nan, -0.5):
+        directional = np.ones((2, m))
+        directional[0, 5] = bad
+        with pytest.raises(InvalidProblemError, match=r"finite and >= 0, got .* at element 5 \(1 "):
+            element_edges(mesh, marked, directional)
+    with pytest.raises(InvalidProblemError, match="ratio must be >= 1, got nan"):
+        element_edges(mesh, marked, np.ones((2, m)), ratio=np.nan)
+    tri = MeshTri()
+    with pytest.raises(
+        InvalidProblemError, match=r"MeshQuad1 .* got MeshTri1 with t2f of shape \(3,"
+    ):
+        element_edges(tri, np.ones(tri.t.shape[1], dtype=bool), anisotropic=False)
+
+
 def test_isotropic_edges_are_all_edges_of_marked_elements(mesh):
     marked = np.zeros(mesh.t.shape[1], dtype=bool)
     marked[[0, 7, 13]] = True
