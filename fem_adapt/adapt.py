@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 from skfem import MeshQuad1
 
-from .errors import EstimatorWarning, FemAdaptError, InvalidProblemError
+from .errors import EstimatorWarning, FemAdaptError, InvalidMeshError, InvalidProblemError
 from .estimate import ESTIMATORS, Indicators
 from .formulation import formulate
 from .mark import MARKINGS, Marking, mark
@@ -53,7 +53,7 @@ from .solve import solve as solve_refinement
 from .templates import MeshHistory, RefinedMesh, apply_refinement
 from .topology import quad_topology
 from .transfer import transfer_plan
-from .validate import validate_refinement
+from .validate import _check_folds, validate_refinement
 
 __all__ = [
     "COLUMNS",
@@ -503,6 +503,7 @@ def adapt(
             stacklevel=2,
         )
     if not resume:
+        _check_input_mesh(mesh, "the first mesh")
         _check_initial_budget(mesh, problem, max_elements, max_dofs)
     outdir = _prepare_out(out, resume)
     if resume and write_meshes and outdir is not None:
@@ -511,6 +512,7 @@ def adapt(
     if state.round > 0:
         _check_resumed_budget(state, problem, max_elements, max_dofs)
     elif resume:  # nothing was saved: the run starts on the first mesh after all
+        _check_input_mesh(mesh, "the first mesh")
         _check_initial_budget(mesh, problem, max_elements, max_dofs)
     rows: list[dict] = list(state.rows)
     if state.round >= rounds:
@@ -828,6 +830,21 @@ def _over_budget(mesh, problem, max_elements, max_dofs) -> tuple[int, str, str, 
         if n > max_dofs:
             return n, "DOFs", "max_dofs", max_dofs
     return None
+
+
+def _check_input_mesh(mesh, what: str) -> None:
+    """Refuse a mesh the refinement cannot take (as :func:`fem_adapt.io.read_mesh`
+    does): later, its faults would surface as a refined mesh failing its check,
+    which the loop reports as a bug (``AdaptError.internal``)."""
+    t = getattr(mesh, "t", None)
+    if t is None or np.shape(t)[0] != 4:
+        raise InvalidMeshError(
+            f"{what} must be a MeshQuad1 (cells of shape (4, M)), got {type(mesh).__name__}"
+        )
+    try:
+        _check_folds(quad_topology(mesh.p, mesh.t, check=True))
+    except InvalidMeshError as e:
+        raise InvalidMeshError(f"{what}: {e}") from None
 
 
 def _check_initial_budget(mesh, problem, max_elements, max_dofs) -> None:
@@ -1305,6 +1322,10 @@ def _load_state(data) -> _State:
         param=np.array(data["param"]),
         origin_corners=np.array(data["origin_corners"]),
     )
+    # A damaged file (the rounds are written atomically) is refused here, so that
+    # the round before is taken instead; the refiners skip this check for meshes
+    # with a history.
+    _check_input_mesh(mesh, "the saved mesh")
     previous = RefinedMesh(
         mesh=mesh,
         parent=np.array(data["refined_parent"]),

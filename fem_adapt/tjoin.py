@@ -983,9 +983,9 @@ class TJoinCache:
         self.solves = 0
         self.builds = 0
         self._local = np.zeros(n, dtype=np.int64)  # scratch: graph node -> part node
-        # The small components' session: (edges, nodes, session, member mask over
-        # components, component of each edge, of each node)
-        self._small: tuple | None = None
+        # The small components' sessions, each (edges, nodes, session, member mask
+        # over components, component of each edge, of each node); None: not built
+        self._small: list[tuple] | None = None
 
     def seed(self, weight: np.ndarray, odd: np.ndarray, used: np.ndarray) -> None:
         """Start from a known minimum T-join ``used`` of ``weight`` and T = ``odd``."""
@@ -1021,14 +1021,40 @@ class TJoinCache:
         self.builds += 1
         return edges, nodes, TJoinSession(sub, self.q, localize=localize)
 
-    def _small_solve(self, inside: np.ndarray, weight: np.ndarray, odd: np.ndarray) -> tuple:
-        """Match the kept small components ``inside`` (a component mask) again.
+    def _small_sessions(self, members: np.ndarray, weight: np.ndarray, odd: np.ndarray):
+        """Sessions over the small components ``members`` (a component mask).
+
+        As few as keep each one's integer weights well inside a session's sum
+        limit (a quarter of it, for the weights' later changes): one session of
+        them all reached it near a few million quads.
+        """
+        g = self.g
+        members = members.copy()
+        members[self.comp[g.boundary_node]] = False
+        finite = np.isfinite(weight)
+        units = np.where(finite, 2.0 * self.q * np.abs(np.where(finite, weight, 0.0)), 0.0)
+        per_comp = np.bincount(self.edge_comp, weights=units, minlength=self.n_comp)
+        ids = np.flatnonzero(members)
+        chunk = np.floor(np.cumsum(per_comp[ids]) / (_SESSION_BIG / 4)).astype(np.int64)
+        sessions = []
+        for k in np.unique(chunk).tolist():
+            mask = np.zeros(self.n_comp, dtype=bool)
+            mask[ids[chunk == k]] = True
+            edges, nodes, session = self._part(mask, weight, odd, localize=False)
+            node_comp = self.comp[nodes]
+            node_comp[-1] = self.comp[g.boundary_node]  # the boundary node: never a member
+            sessions.append((edges, nodes, session, mask, self.edge_comp[edges], node_comp))
+        return sessions
+
+    @staticmethod
+    def _small_solve(kept: tuple, inside: np.ndarray, weight: np.ndarray, odd: np.ndarray):
+        """Match the components ``inside`` (a component mask) of one kept session again.
 
         The session sees T only there; elsewhere its weights are made
         non-negative, so that no default-taken negative edge puts T back.
         Returns ``(edges, nodes, None, used)`` for those components.
         """
-        edges, nodes, session, _, edge_comp, node_comp = self._small
+        edges, nodes, session, _, edge_comp, node_comp = kept
         e_in = inside[edge_comp]
         n_in = inside[node_comp]
         w = weight[edges]
@@ -1124,21 +1150,18 @@ class TJoinCache:
             built[c] = self._part(one, weight, odd, localize=False)
             parts.append(built[c])
         small = changed & (self.size < self.large)
-        small_kept = None
+        small_kept = []
         if small.any():
             if self._small is None:
-                members = live & (self.size < self.large)
-                members[self.comp[g.boundary_node]] = False
-                edges, nodes, session = self._part(members, weight, odd, localize=False)
-                node_comp = self.comp[nodes]
-                node_comp[-1] = self.comp[g.boundary_node]  # never a member
-                self._small = (edges, nodes, session, members, self.edge_comp[edges], node_comp)
-            members = self._small[3]
-            inside = small & members
-            if inside.any():
-                small_kept = self._small_solve(inside, weight, odd)
-            if (small & ~members).any():
-                parts.append(self._part(small & ~members, weight, odd))
+                self._small = self._small_sessions(live & (self.size < self.large), weight, odd)
+            outside = small.copy()
+            for kept in self._small:
+                inside = small & kept[3]
+                outside &= ~kept[3]
+                if inside.any():
+                    small_kept.append(self._small_solve(kept, inside, weight, odd))
+            if outside.any():
+                parts.append(self._part(outside, weight, odd))
         log.debug(
             "tjoin cache: %d changed components, %d nodes (%d near), %d builds so far",
             ids.size,
@@ -1148,9 +1171,9 @@ class TJoinCache:
         )
         # All parts first: a part that cannot be matched leaves the cache as it was.
         joins = [session.solve(weight[edges], odd[nodes]) for edges, nodes, session in parts]
-        if small_kept is not None:
-            parts.append(small_kept[:3])
-            joins.append(small_kept[3])
+        for edges, nodes, none, used in small_kept:
+            parts.append((edges, nodes, none))
+            joins.append(used)
         near_joins = [self._near(c, weight, odd, near) for c in nearby]
         pw, pt, pu = self._proved
         for (edges, nodes, _), used in zip(parts, joins, strict=True):

@@ -211,7 +211,7 @@ def element_coefficient(mesh: MeshQuad1, value: Coefficient, name: str) -> np.nd
     if callable(value):
         centre = mesh.p[:, mesh.t].mean(axis=1)
         out = np.asarray(value(centre[0], centre[1]), dtype=np.float64)
-        if out.shape not in ((), (m,)):
+        if out.ndim > 1 or out.size not in (1, m):
             raise InvalidProblemError(
                 f"{name}(x, y) must give one value per element, shape ({m},) (or a number), "
                 f"got shape {out.shape}"

@@ -744,7 +744,23 @@ def test_bad_options_are_refused_before_the_first_solve(tmp_path, monkeypatch):
     assert solves == []
 
 
-@pytest.mark.parametrize("damage", ["truncated", "garbage", "objects"])
+def test_the_first_mesh_is_checked_as_read_mesh_checks_it(case):
+    """A hanging vertex had surfaced as a refined mesh failing its check: a bug
+    ('internal'), where the input was at fault."""
+    from skfem import MeshQuad1
+
+    from fem_adapt.errors import InvalidMeshError
+
+    # Two unit squares under one 2 x 1 cell: vertex 4, (1, 1), hangs on edge (5, 3).
+    p = np.array(
+        [[0.0, 1.0, 2.0, 2.0, 1.0, 0.0, 2.0, 0.0], [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 2.0, 2.0]]
+    )
+    t = np.array([[0, 1, 4, 5], [1, 2, 3, 4], [5, 3, 6, 7]]).T
+    with pytest.raises(InvalidMeshError, match=r"the first mesh: .*vertex 4 at \(1, 1\) hangs"):
+        adapt(case.problem, MeshQuad1(p, t), rounds=2)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "objects", "crack"])
 def test_resume_steps_back_over_a_damaged_last_round(case, tmp_path, caplog, damage):
     """A damaged last state file had stopped the resume ('round 0, stage resume', or
     numpy's allow_pickle message); the round before is as good a start."""
@@ -754,8 +770,21 @@ def test_resume_steps_back_over_a_damaged_last_round(case, tmp_path, caplog, dam
         last.write_bytes(last.read_bytes()[:200])
     elif damage == "garbage":
         last.write_bytes(b"not a numpy file at all")
-    else:
+    elif damage == "objects":
         np.savez(last, rows=np.array([{"a": 1}], dtype=object))
+    else:  # a cell's shared corner gets a copy of its own: the saved mesh cracks
+        last = next(
+            path
+            for path in sorted((tmp_path / "state").glob("round_*.npz"))[::-1]
+            if not bool(np.load(path)["final"])
+        )
+        data = dict(np.load(last, allow_pickle=False))
+        p, t = data["p"], data["t"].copy()
+        j = int(np.argmax(np.bincount(t.ravel())[t[:, 0]] > 1))
+        data["p"] = np.concatenate([p, p[:, [t[j, 0]]]], axis=1)
+        t[j, 0] = p.shape[1]
+        data["t"] = t
+        np.savez(last, **data)
     with caplog.at_level("WARNING", logger="fem_adapt"):
         resumed = adapt(case.problem, case.mesh, rounds=5, out=tmp_path, resume=True)
     assert f"cannot read {last}" in caplog.text and "trying the round before" in caplog.text

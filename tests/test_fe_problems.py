@@ -142,6 +142,9 @@ def test_poisson_errors(y_mesh):
         Poisson(kappa=lambda x, y: np.ones(3)).solve(y_mesh)
     with pytest.raises(InvalidProblemError, match=r"source\(x, y\) must give .* got shape \(3,\)"):
         Poisson(source=lambda x, y: np.ones(3)).solve(y_mesh)
+    # ... while a value that broadcasts is taken, as before.
+    one = Poisson(kappa=lambda x, y: np.full(1, 2.0)).solve(y_mesh)
+    assert np.allclose(one.u, Poisson(kappa=2.0).solve(y_mesh).u)
 
 
 def test_singular_system_is_a_solve_error():

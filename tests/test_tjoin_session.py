@@ -221,3 +221,40 @@ def test_a_penalty_beyond_the_integer_weights_is_named(stable):
     assert run(1e9).optimal
     with pytest.raises(InvalidProblemError, match=r"cost of 1e\+12 .* at most 1.07e\+09"):
         run(1e12)
+
+
+def test_cache_splits_the_small_components_sessions_by_their_weight_sum(monkeypatch):
+    """One kept session over all small components had passed fusion-blossom's
+    sum limit (ValueError, and the stable search solved afresh from there on)."""
+    from fem_adapt import tjoin
+    from fem_adapt.tjoin import fresh_tjoin
+
+    monkeypatch.setattr(tjoin, "_SESSION_BIG", 2**12)  # 100 components of 72 units each
+    m = 100
+    a = np.arange(m) * 2
+    b = 2 * m  # the boundary node
+    u = np.concatenate([a, a, a + 1])
+    v = np.concatenate([a + 1, np.full(m, b), np.full(m, b)])
+    weight = np.full(u.size, 3.0)
+    odd = np.zeros(b + 1, dtype=bool)
+    odd[a] = True
+    g = StripGraph(
+        n_nodes=b + 1,
+        u=u,
+        v=v,
+        weight=weight.copy(),
+        label=np.arange(u.size),
+        face=np.zeros(u.size, dtype=np.int64),
+        odd=odd,
+    )
+    cache = TJoinCache(g, 4)
+    cache.seed(weight, odd, fresh_tjoin(g, weight, odd))
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        weight = weight.copy()
+        weight[rng.choice(u.size, size=5, replace=False)] = rng.choice([0.25, 1.0, 5.0], size=5)
+        used = cache.solve(weight, odd)
+        assert float(weight[used].sum()) == pytest.approx(
+            float(weight[fresh_tjoin(g, weight, odd)].sum())
+        )
+    assert len(cache._small) > 1
