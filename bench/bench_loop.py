@@ -38,7 +38,7 @@ from warm import warm_memory  # noqa: E402
 from cases.lshape import make_case  # noqa: E402
 from fem_adapt import apply_refinement, formulate, quad_topology, solve  # noqa: E402
 from fem_adapt.adapt import adapt, square_faces  # noqa: E402
-from fem_adapt.transfer import transfer_plan  # noqa: E402
+from fem_adapt.transfer import region_candidates, transfer_plan  # noqa: E402
 
 STAGES = ("t_solve", "t_estimate", "t_mark", "t_refine", "t_validate", "t_transfer")
 
@@ -67,7 +67,6 @@ def stable_step(mesh, split, history, previous=None, c: float = 1.0):
     Returns the StableRefinedMesh, the transfer's candidate cells (the other faces
     of each face's y-region, as the loop passes them) and the stage times.
     """
-    from fem_adapt.adapt import _region_candidates
     from fem_adapt.stable import apply_stable, formulate_stable, solve_stable
 
     t0 = time.perf_counter()
@@ -79,7 +78,7 @@ def stable_step(mesh, split, history, previous=None, c: float = 1.0):
     t2 = time.perf_counter()
     out = apply_stable(mesh, solution, history=history)
     t3 = time.perf_counter()
-    candidates = _region_candidates(previous, mesh.t.shape[1])
+    candidates = region_candidates(getattr(previous, "regions", None), mesh.t.shape[1])
     return out, candidates, {"formulate": t1 - t0, "tjoin": t2 - t1, "apply": t3 - t2}
 
 

@@ -52,7 +52,7 @@ from .mark import MARKINGS, Marking, mark
 from .solve import solve as solve_refinement
 from .templates import MeshHistory, RefinedMesh, apply_refinement
 from .topology import quad_topology
-from .transfer import transfer_plan
+from .transfer import region_candidates, transfer_plan
 from .validate import _check_folds, validate_refinement
 
 __all__ = [
@@ -342,18 +342,6 @@ def _core(step):
     """The RefinedMesh of what a refinement step returned."""
     inner = getattr(step, "refined", None)
     return inner if inner is not None else step
-
-
-def _region_candidates(previous, n_faces: int) -> np.ndarray | None:
-    """For each face of a y-region, the other two faces of its region (else -1), ``(M, 2)``."""
-    regions = getattr(previous, "regions", None)
-    if regions is None or regions.n_regions == 0:
-        return None
-    faces = np.asarray(regions.faces, dtype=np.int64)  # (R, 3)
-    out = np.full((n_faces, 2), -1, dtype=np.int64)
-    for j in range(3):
-        out[faces[:, j]] = faces[:, [(j + 1) % 3, (j + 2) % 3]]
-    return out
 
 
 # ---------------------------------------------------------------------------
@@ -774,7 +762,9 @@ def _refine(refine_fn, state: _State, split, k: int, options: AdaptOptions, row:
 def _transfer(refined: RefinedMesh, solution, previous, k: int, row: dict) -> np.ndarray:
     def run():
         # Children of opened y-regions may lie in any face of their region.
-        candidates = _region_candidates(previous, solution.basis.mesh.t.shape[1])
+        candidates = region_candidates(
+            getattr(previous, "regions", None), solution.basis.mesh.t.shape[1]
+        )
         plan = transfer_plan(refined, solution.basis, candidates=candidates)
         return plan.apply(solution.u)
 

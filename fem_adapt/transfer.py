@@ -271,13 +271,39 @@ def _on_parent_map(corners_old: np.ndarray, mesh_new, parent, local, candidate) 
     return out
 
 
+def region_candidates(regions, n_faces: int) -> np.ndarray | None:
+    """For each face of a y-region, the other two faces of its region (else -1).
+
+    Parameters
+    ----------
+    regions : YRegions or None
+        The y-regions of the mesh that was refined (``faces`` (R, 3)).
+    n_faces : int
+        That mesh's number of faces.
+
+    Returns
+    -------
+    (n_faces, 2) int array, or None without regions
+        The ``candidates`` of :func:`transfer_plan` for a stable refinement.
+    """
+    if regions is None or len(regions.faces) == 0:
+        return None
+    faces = np.asarray(regions.faces, dtype=np.int64)  # (R, 3)
+    out = np.full((n_faces, 2), -1, dtype=np.int64)
+    for j in range(3):
+        out[faces[:, j]] = faces[:, [(j + 1) % 3, (j + 2) % 3]]
+    return out
+
+
 def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> TransferPlan:
     """Build the transfer from ``basis_old`` (on the input mesh) to the refined mesh.
 
     Parameters
     ----------
-    refined : RefinedMesh
-        Needs ``mesh``, ``parent`` and ``local``.
+    refined : RefinedMesh or StableRefinedMesh
+        Needs ``mesh``, ``parent`` and ``local``. A stable refinement's (its
+        solution's problem holds the y-regions that may have been opened)
+        brings its own ``candidates``.
     basis_old : skfem.CellBasis
         Q1 or Q2 basis (scalar or ``ElementVector``) on the mesh that was refined.
     basis_new : skfem.CellBasis, optional
@@ -289,11 +315,22 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
         refinements whose children are not inside their parent: the grid cells of
         an opened y-region (stable refinement) cover parts of all three region
         faces. A DOF whose point lies outside its parent is looked up in these.
+        By default, those of the stable refinement's regions
+        (:func:`region_candidates`).
 
     Returns
     -------
     TransferPlan
     """
+    if getattr(refined, "local", None) is None and hasattr(refined, "refined"):
+        refined = refined.refined  # a StableRefinedMesh
+    if candidates is None:
+        # Without them, the children of opened regions outside their parent face
+        # would be extrapolated from it: a silent error of 1e-2 on smooth fields.
+        problem = getattr(getattr(refined, "solution", None), "problem", None)
+        regions = getattr(problem, "regions", None)
+        if regions is not None:
+            candidates = region_candidates(regions, basis_old.mesh.t.shape[1])
     local = getattr(refined, "local", None)
     if local is None:
         raise InvalidProblemError(

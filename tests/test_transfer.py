@@ -223,8 +223,8 @@ def test_transfer_of_a_large_refinement_is_exact():
 def test_stable_refinement_transfer_uses_the_region_faces(monkeypatch):
     # Opened y-regions become their parent's 2 x 2 grid: those children straddle the
     # region's three faces, and only the candidates make the transfer nodal.
-    from fem_adapt.adapt import _region_candidates
     from fem_adapt.stable import GRID_TEMPLATE_OFFSET, refine_stable
+    from fem_adapt.transfer import region_candidates
 
     m0 = jittered_grid(6, 6, amount=0.2, seed=2)
     first = refine_stable(m0, circle_edges(m0, centre=(0.45, 0.45)), c=1.0)
@@ -238,7 +238,7 @@ def test_stable_refinement_transfer_uses_the_region_faces(monkeypatch):
     )
     r = second.refined
     assert (r.template >= GRID_TEMPLATE_OFFSET).any()
-    candidates = _region_candidates(first, m1.t.shape[1])
+    candidates = region_candidates(first.regions, m1.t.shape[1])
     old_b, new_b = CellBasis(m1, ElementQuad2()), CellBasis(r.mesh, ElementQuad2())
     u = np.random.default_rng(0).normal(size=old_b.N)
     expected = old_b.probes(new_b.doflocs) @ u
@@ -253,7 +253,12 @@ def test_stable_refinement_transfer_uses_the_region_faces(monkeypatch):
     chunked = transfer_plan(r, old_b, new_b, candidates=candidates).matrix
     assert (whole != chunked).nnz == 0
     # Without them, points outside the parent are extrapolated: wrong.
-    assert np.abs(transfer_plan(r, old_b, new_b).apply(u) - expected).max() > 1e-2
+    none = np.full_like(candidates, -1)
+    assert np.abs(transfer_plan(r, old_b, new_b, candidates=none).apply(u) - expected).max() > 1e-2
+    # By default a stable refinement brings its own (its solution's regions); the
+    # README's plain call had transferred such an error silently.
+    for refined in (r, second):
+        assert np.abs(transfer_plan(refined, old_b, new_b).apply(u) - expected).max() < 1e-11
     with pytest.raises(InvalidProblemError, match="candidates"):
         transfer_plan(r, old_b, new_b, candidates=candidates[:-1])
 
