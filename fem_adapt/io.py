@@ -586,6 +586,8 @@ def _check_mesh_target(path: Path, file_format: str | None = None) -> str:
     fmt = _format_of(path, file_format, writing=True)
     if fmt in _NO_QUAD_FORMATS:
         raise MeshWriteError(f"{path}: the {fmt} format cannot store quad cells")
+    if fmt in _UNREADABLE_QUAD_FORMATS:
+        raise MeshWriteError(f"{path}: {_UNREADABLE_QUAD_FORMATS[fmt]}; use vtu, xdmf or msh")
     return fmt
 
 
@@ -721,6 +723,11 @@ _LINE_FORMATS = frozenset({"vtu", "vtk", "xdmf", "gmsh", "gmsh22", "medit", "su2
 # Formats that store arbitrary named cell data.
 _DATA_FORMATS = frozenset({"vtu", "vtk", "xdmf"})
 # Formats meshio "writes" by silently dropping quads, or cannot write quads at all.
+# Formats meshio writes quads to without an error, but not readably.
+_UNREADABLE_QUAD_FORMATS = {
+    "h5m": "meshio writes only the points of a quad mesh to h5m",
+    "cgns": "meshio cannot read back the cgns files it writes",
+}
 _NO_QUAD_FORMATS = frozenset(
     {"stl", "off", "wkt", "svg", "dolfin-xml", "flac3d", "tetgen", "ugrid", "neuroglancer"}
 )
@@ -729,8 +736,10 @@ _NO_QUAD_FORMATS = frozenset(
 def _fill(a: np.ndarray, n: int) -> np.ndarray:
     """A placeholder block of ``n`` rows for ``a``'s array on line cells."""
     shape = (n, *a.shape[1:])
-    if np.issubdtype(a.dtype, np.integer):
+    if np.issubdtype(a.dtype, np.signedinteger):
         return np.full(shape, -1, dtype=a.dtype)
+    if np.issubdtype(a.dtype, np.unsignedinteger):
+        return np.full(shape, np.iinfo(a.dtype).max, dtype=a.dtype)  # no -1 there
     return np.full(shape, np.nan)
 
 
@@ -771,7 +780,17 @@ def _meshio_mesh(
         line_tags = np.concatenate([np.full(len(ids), tag, np.int32) for tag, ids in b_sets])
     untagged = 0 if fmt in ("gmsh", "gmsh22", "medit") else -1
     quad_tags = np.full(m, untagged, dtype=np.int32)
+    owner = np.full(m, -1, dtype=np.int64)
     for tag, ids in s_sets:  # an element in several subdomains keeps the last tag
+        both = ids[owner[ids] >= 0]
+        if both.size and lines_fmt:
+            first = {t: n for t, n in s_labels.items()}
+            dropped.append(
+                f"overlapping subdomains (one tag per cell: cell {both[0]} is in "
+                f"{first.get(int(quad_tags[both[0]]), int(quad_tags[both[0]]))!r} and "
+                f"{first.get(tag, tag)!r}, and keeps the second; {both.size} such cells)"
+            )
+        owner[ids] = tag
         quad_tags[ids] = tag
 
     cells = [("quad", mesh.t.T.astype(np.int64))]

@@ -373,9 +373,39 @@ def test_write_errors(tmp_path):
         write_mesh(tmp_path / "a.xyz", mesh)
     with pytest.raises(MeshWriteError, match="stl format cannot store quad cells"):
         write_mesh(tmp_path / "a.stl", mesh)
+    # Both had been written without an error, and could not be read back.
+    with pytest.raises(MeshWriteError, match="only the points of a quad mesh to h5m"):
+        write_mesh(tmp_path / "a.h5m", mesh)
+    with pytest.raises(MeshWriteError, match="cannot read back the cgns"):
+        write_mesh(tmp_path / "a.cgns", mesh)
     with pytest.raises(ValueError, match="must have shape"):
         write_mesh(tmp_path / "a.vtu", mesh, cell_data={"bad": np.zeros(3)})
     assert files_in(tmp_path) == set()
+
+
+@pytest.mark.parametrize("ext", [".vtu", ".xdmf"])
+def test_unsigned_cell_data_beside_boundary_lines(tmp_path, ext):
+    """Its placeholder on the boundary lines was -1: 'out of bounds for uint8'."""
+    if ext == ".xdmf":
+        pytest.importorskip("h5py")
+    mesh = grid(2, 2).with_boundaries({"left": lambda x: x[0] == 0})
+    flags = np.array([1, 0, 255, 7], dtype=np.uint8)
+    write_mesh(tmp_path / f"a{ext}", mesh, cell_data={"flags": flags})
+    raw = meshio.read(tmp_path / f"a{ext}")
+    quads = [i for i, block in enumerate(raw.cells) if block.type == "quad"][0]
+    assert np.array_equal(np.ravel(raw.cell_data["flags"][quads]), flags)
+
+
+def test_overlapping_subdomains_are_said_to_be_lost(tmp_path, caplog):
+    """A cell in two subdomains keeps one tag: that had gone unsaid."""
+    mesh = grid(3, 1).with_subdomains({"fluid": np.array([0, 1]), "heated": np.array([1, 2])})
+    with caplog.at_level("WARNING", logger="fem_adapt"):
+        write_mesh(tmp_path / "a.vtu", mesh)
+    assert "cell 1 is in 'fluid' and 'heated', and keeps the second" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="fem_adapt"):
+        write_mesh(tmp_path / "b.vtu", grid(3, 1).with_subdomains({"fluid": np.array([0, 1])}))
+    assert "overlapping" not in caplog.text
 
 
 def test_extra_cell_data(tmp_path):
