@@ -135,11 +135,13 @@ def region_costs(
         mask = np.asarray(where(centre[0], centre[1]))
         mask = np.broadcast_to(mask, (topo.n_faces,))
     mask = np.asarray(mask)
-    if mask.shape != (topo.n_faces,):
+    if mask.shape != (topo.n_faces,) or mask.dtype != bool:
+        # Face ids of length M, or 0/1 floats, would be taken for a mask silently.
         raise InvalidProblemError(
-            f"region mask must have shape ({topo.n_faces},), got {mask.shape}"
+            f"region mask must be a bool array of shape ({topo.n_faces},), got "
+            f"{mask.dtype} of shape {mask.shape}"
         )
-    return np.where(mask.astype(bool), float(inside), float(outside))
+    return np.where(mask, float(inside), float(outside))
 
 
 def _index_mask(n: int, value, name: str, what: str = "edge") -> np.ndarray:

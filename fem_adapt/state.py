@@ -177,12 +177,13 @@ def _checked_state(path: Path, data: dict, m: int) -> dict:
         a = a.reshape(shape).astype(np.float64)
         bad = ~np.isfinite(a).reshape(m, -1).all(axis=1)
         if key in ("origin", "y_region_id", "y_role"):
-            bad |= a != np.round(a)
+            # Ids beyond 2^53 are not exact in float64, nor castable to int64 beyond 2^63.
+            bad |= (a != np.round(a)) | (np.abs(a) > 2.0**53)
         if bad.any():
             c = int(np.flatnonzero(bad)[0])
             raise MeshReadError(
                 f"{path}: cell data {key!r} of cells {_preview(np.flatnonzero(bad))} is not "
-                f"{'a finite integer' if a.ndim == 1 else 'finite'} (cell {c}: "
+                f"{'a finite integer below 2^53' if a.ndim == 1 else 'finite'} (cell {c}: "
                 f"{a[c].tolist() if a.ndim > 1 else a[c]})"
             )
         out[key] = a

@@ -547,6 +547,14 @@ def _check_inputs(mesh, solution, history):
             f"{topo.n_vertices} vertices and {topo.n_faces} cells, the mesh "
             f"{p.shape[1]} vertices and {t.shape[1]} cells (or different cells)"
         )
+    moved = np.flatnonzero((p != np.asarray(topo.p)).any(axis=0))
+    if moved.size:
+        v = int(moved[0])
+        raise InvalidProblemError(
+            f"the solution was computed for another mesh: vertex {v} is at "
+            f"{tuple(p[:, v].tolist())} in the mesh, at {tuple(np.asarray(topo.p)[:, v].tolist())} "
+            f"in the solution's topology ({moved.size} such vertices)"
+        )
     split = np.asarray(solution.split, dtype=bool)
     if split.shape != (topo.n_edges,):
         raise InvalidProblemError(

@@ -317,6 +317,11 @@ def test_region_costs_move_singularities_out():
     centre = topo.p[:, topo.t[:, sol.y[:, 0]]].mean(axis=1)
     assert sol.n_y > 0
     assert (np.hypot(centre[0] - 0.5, centre[1] - 0.5) >= 0.3).all()
+    # Face ids of length M, or 0/1 floats, had been taken for a mask.
+    ids = np.arange(topo.n_faces) % 3
+    for mask in (ids, ids / 2.0):
+        with pytest.raises(InvalidProblemError, match="region mask must be a bool array"):
+            region_costs(topo, 1e3, 1.0, mask=mask)
 
 
 def test_infeasible_three_mandatory_one_forbidden():

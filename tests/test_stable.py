@@ -1006,6 +1006,8 @@ def _edit_state(src, dst, key, edit):
         ),
         ("origin", lambda a: a.__setitem__(3, -5), "'origin' of cells [3] is a negative"),
         ("origin", lambda a: a.__setitem__(3, 2.5), "'origin' of cells [3] is not a finite int"),
+        # Beyond int64 the cast had overflowed, and a bogus origin quad was named.
+        ("origin", lambda a: a.__setitem__(3, 2.0**70), "'origin' of cells [3] is not a finite"),
         ("origin_corners", lambda a: a.__setitem__((0, 0), a[0, 0] + 9), "'origin_corners' of"),
         ("y_role", None, "is not 0, 1, 2"),
         ("y_role", "swap", "'y_role' of cells"),

@@ -616,6 +616,13 @@ def test_solution_of_another_mesh_is_rejected():
     sol = all_edges_solution(other, "simple")
     with pytest.raises(InvalidProblemError, match="another mesh"):
         apply_refinement(mesh, sol)
+    # The same cells on other points had been refined silently (apply_stable refused).
+    from skfem import MeshQuad1
+
+    same = all_edges_solution(mesh, "simple")
+    moved = MeshQuad1(mesh.p * np.array([[1.0], [-1.0]]), mesh.t)
+    with pytest.raises(InvalidProblemError, match=r"another mesh: vertex \d+ is at"):
+        apply_refinement(moved, same)
 
 
 def test_history_of_wrong_size_is_rejected():
