@@ -197,9 +197,22 @@ def snap_noise(costs: np.ndarray) -> np.ndarray:
     return np.where(np.abs(costs) < NOISE, 0.0, costs)
 
 
+def cost_array(c) -> np.ndarray:
+    """``c`` as a float array, or an :class:`InvalidProblemError` saying what it got."""
+    try:
+        arr = np.asarray(c)
+        if arr.dtype.kind not in "biuf":  # complex, strings, objects
+            raise TypeError
+        return arr.astype(np.float64)
+    except (TypeError, ValueError):
+        raise InvalidProblemError(
+            f"c must be a number or an array of real numbers, got {type(c).__name__} {c!r:.60}"
+        ) from None
+
+
 def _y_costs(topo: QuadTopology, c) -> np.ndarray:
     m = topo.n_faces
-    arr = snap_noise(np.asarray(c, dtype=np.float64))
+    arr = snap_noise(cost_array(c))
     if arr.ndim == 0:
         arr = np.full((4, m), float(arr))
     elif arr.shape == (m,):

@@ -847,6 +847,10 @@ def _checked_data(cell_data: Mapping[str, np.ndarray] | None, m: int) -> dict[st
                 f"cell_data[{name!r}] must have shape ({m},) or ({m}, k) for the mesh's {m} "
                 f"cells, got {a.shape}"
             )
+        if not isinstance(name, str):
+            raise InvalidProblemError(
+                f"cell_data names must be strings, got {type(name).__name__} {name!r}"
+            )
         if name in ("boundary", "subdomain") or name.startswith(
             ("gmsh:", "medit:", *_NAME_PREFIX.values())
         ):

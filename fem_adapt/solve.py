@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from numbers import Real
 from typing import Literal
 
 from .errors import InvalidProblemError
@@ -62,6 +63,8 @@ def solve(
         )
     if method not in METHODS:
         raise InvalidProblemError(f"method must be one of {METHODS}, got {method!r}")
+    if isinstance(time_limit, bool) or not isinstance(time_limit, Real) or not time_limit > 0:
+        raise InvalidProblemError(f"time_limit must be a positive number, got {time_limit!r}")
     if method == "auto":
         method = "tjoin" if problem.per_face else "milp"
         log.debug("auto solver picked %s", method)

@@ -50,7 +50,14 @@ from .errors import (
     _preview,
     _require_mesh,
 )
-from .formulation import RefinementProblem, _index_mask, formulate, indicators, snap_noise
+from .formulation import (
+    RefinementProblem,
+    _index_mask,
+    cost_array,
+    formulate,
+    indicators,
+    snap_noise,
+)
 from .milp import RowBuilder
 from .solution import relative_gap, solution_summary
 from .stripgraph import TURN, StripGraph, flip_parity
@@ -473,9 +480,13 @@ def formulate_stable(
     m = topo.n_faces
     regions = regions if regions is not None else YRegions.empty()
     _check_state(topo, history, regions)
-    c_arr = np.asarray(c, dtype=np.float64)
+    c_arr = cost_array(c)
     if c_arr.ndim == 2:
         raise InvalidProblemError("the stable formulation takes constant or per-face costs")
+    if c_arr.shape not in ((), (m,)):
+        raise InvalidProblemError(
+            f"c must be a scalar or a per-face array ({m},), got shape {c_arr.shape}"
+        )
     c_face = snap_noise(np.broadcast_to(c_arr, (m,)).astype(np.float64))
     param = history.param if history is not None else None
     redges = regions.edges(topo)

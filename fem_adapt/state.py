@@ -47,7 +47,17 @@ def save_state(path: str | os.PathLike, mesh, history: MeshHistory, regions: YRe
     """Write ``mesh`` with its refinement state (atomic, see :func:`fem_adapt.io.write_mesh`)."""
     from .io import write_mesh
 
-    t = mesh[1] if isinstance(mesh, tuple) else mesh.t
+    if not hasattr(mesh, "t") or not hasattr(mesh, "p"):
+        hint = " (out.mesh)" if hasattr(mesh, "refined") or hasattr(mesh, "parent") else ""
+        raise InvalidProblemError(
+            f"save_state takes the refined mesh itself{hint}, a MeshQuad1, "
+            f"got {type(mesh).__name__}"
+        )
+    if not isinstance(history, MeshHistory):
+        raise InvalidProblemError(f"history must be a MeshHistory, got {type(history).__name__}")
+    if regions is not None and not isinstance(regions, YRegions):
+        raise InvalidProblemError(f"regions must be YRegions or None, got {type(regions).__name__}")
+    t = mesh.t
     m = np.asarray(t).shape[1]
     if history.n_faces != m:
         raise InvalidProblemError(

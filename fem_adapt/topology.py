@@ -70,6 +70,8 @@ def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False)
         raise InvalidMeshError("the mesh has no cells")
     if not np.issubdtype(t.dtype, np.integer):
         raise InvalidMeshError(f"cell indices must be integers, got dtype {t.dtype}")
+    if p.dtype.kind not in "biuf":
+        raise InvalidMeshError(f"points must be real numbers, got dtype {p.dtype}")
     if not np.all(np.isfinite(p)):
         bad = np.flatnonzero(~np.all(np.isfinite(p), axis=0))
         raise InvalidMeshError(f"points {_preview(bad)} have non-finite coordinates")

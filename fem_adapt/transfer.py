@@ -95,9 +95,10 @@ class TransferPlan:
     def apply(self, u_old: np.ndarray) -> np.ndarray:
         """Transfer ``u_old`` ``(N_old,)`` or ``(N_old, k)`` to the refined mesh."""
         u_old = np.asarray(u_old)
-        if u_old.shape[0] != self.shape[1]:
+        if u_old.ndim not in (1, 2) or u_old.shape[0] != self.shape[1]:
             raise InvalidProblemError(
-                f"field has {u_old.shape[0]} DOFs, the plan expects {self.shape[1]}"
+                f"field must have shape ({self.shape[1]},) or ({self.shape[1]}, k), one row "
+                f"per DOF of the old basis ({self.shape[1]} DOFs), got {u_old.shape}"
             )
         c = self.n_components
         if c == 1:

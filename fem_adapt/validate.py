@@ -348,6 +348,8 @@ def _check_mandatory(
         )
     if subdivision is None:
         return
+    if isinstance(subdivision, bool) or not isinstance(subdivision, (int, np.integer)):
+        raise InvalidMeshError(f"subdivision must be an integer >= 2, got {subdivision!r}")
     if subdivision < 2:
         raise InvalidMeshError(f"subdivision must be >= 2, got {subdivision}")
     frac = np.arange(1, subdivision) / subdivision  # (s-1,)

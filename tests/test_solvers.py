@@ -439,3 +439,56 @@ def test_min_tjoin_whole_false_signals_before_reducing(monkeypatch):
     monkeypatch.setattr(tjoin_module, "_reduce", no_reduction)
     with pytest.raises(WholeGraph):
         min_tjoin(dense, whole=False)
+
+
+def test_bad_arguments_get_typed_errors_naming_them(tmp_path):
+    """Each had escaped as a raw ValueError, TypeError, AttributeError or IndexError."""
+    from skfem import Basis, ElementQuad1
+
+    from fem_adapt import apply_refinement
+    from fem_adapt.errors import FemAdaptError
+    from fem_adapt.io import write_mesh
+    from fem_adapt.stable import refine_stable
+    from fem_adapt.state import save_state
+    from fem_adapt.transfer import transfer_plan
+    from fem_adapt.validate import validate_refinement
+
+    m = grid(4, 4)
+    n = m.t.shape[1]
+    split = [3, 7]
+    refined = apply_refinement(m, solve(formulate(m, split)))
+    stable = refine_stable(m, split)
+    cases = [
+        (lambda: refine_stable(m, split, c=np.ones(n + 1)), rf"per-face array \({n},\)"),
+        (lambda: refine_stable(m, split, c="x"), "c must be a number .* got str"),
+        (lambda: formulate(m, split, c=1 + 1j), "c must be a number .* got complex"),
+        (lambda: formulate((m.p.astype(str), m.t), split), "points must be real numbers"),
+        (lambda: solve(formulate(m, split), "milp", time_limit="a"), "time_limit must be"),
+        (
+            lambda: save_state(tmp_path / "a.vtu", stable, stable.history, stable.regions),
+            r"refined mesh itself \(out.mesh\)",
+        ),
+        (lambda: save_state(tmp_path / "b.vtu", stable.mesh, "h", None), "MeshHistory, got str"),
+        (
+            lambda: save_state(tmp_path / "c.vtu", stable.mesh, stable.history, "r"),
+            "YRegions or None, got str",
+        ),
+        (
+            lambda: write_mesh(tmp_path / "d.vtu", m, cell_data={1: np.ones(n)}),
+            "names must be strings, got int",
+        ),
+        (
+            lambda: validate_refinement(
+                refined, reference=m, mandatory_pairs=m.facets[:, split].T, subdivision=2.5
+            ),
+            "subdivision must be an integer",
+        ),
+        (
+            lambda: transfer_plan(refined, Basis(m, ElementQuad1())).apply(1.0),
+            r"field must have shape \(25,\)",
+        ),
+    ]
+    for call, message in cases:
+        with pytest.raises(FemAdaptError, match=message):
+            call()
+    assert not list(tmp_path.iterdir())  # and no file was written
