@@ -201,7 +201,9 @@ def cost_array(c) -> np.ndarray:
     """``c`` as a float array, or an :class:`InvalidProblemError` saying what it got."""
     try:
         arr = np.asarray(c)
-        if arr.dtype.kind not in "biuf":  # complex, strings, objects
+        if arr.dtype.kind == "O":  # Fraction, Decimal, or lists of them
+            arr = np.asarray(c, dtype=np.float64)
+        if arr.dtype.kind not in "biuf":  # complex, strings
             raise TypeError
         return arr.astype(np.float64)
     except (TypeError, ValueError):

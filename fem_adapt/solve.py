@@ -63,7 +63,8 @@ def solve(
         )
     if method not in METHODS:
         raise InvalidProblemError(f"method must be one of {METHODS}, got {method!r}")
-    if isinstance(time_limit, bool) or not isinstance(time_limit, Real) or not time_limit > 0:
+    limit = time_limit.item() if getattr(time_limit, "shape", None) == () else time_limit
+    if isinstance(limit, bool) or not isinstance(limit, Real) or not limit > 0:
         raise InvalidProblemError(f"time_limit must be a positive number, got {time_limit!r}")
     if method == "auto":
         method = "tjoin" if problem.per_face else "milp"

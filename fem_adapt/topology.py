@@ -75,7 +75,7 @@ def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False)
     if not np.all(np.isfinite(p)):
         bad = np.flatnonzero(~np.all(np.isfinite(p), axis=0))
         raise InvalidMeshError(f"points {_preview(bad)} have non-finite coordinates")
-    if p.size and np.abs(p).max() > _MAX_COORDINATE:
+    if p.size and float(np.abs(p).max()) > _MAX_COORDINATE:  # float32: no overflow
         # Areas and cross products square the coordinates: beyond 1e150 they overflow,
         # and orientation checks and angles fail far from the cause.
         bad = np.flatnonzero(np.abs(p).max(axis=0) > _MAX_COORDINATE)

@@ -325,13 +325,6 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     """
     if getattr(refined, "local", None) is None and hasattr(refined, "refined"):
         refined = refined.refined  # a StableRefinedMesh
-    if candidates is None:
-        # Without them, the children of opened regions outside their parent face
-        # would be extrapolated from it: a silent error of 1e-2 on smooth fields.
-        problem = getattr(getattr(refined, "solution", None), "problem", None)
-        regions = getattr(problem, "regions", None)
-        if regions is not None:
-            candidates = region_candidates(regions, basis_old.mesh.t.shape[1])
     local = getattr(refined, "local", None)
     if local is None:
         raise InvalidProblemError(
@@ -362,6 +355,14 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
             f"basis_old is not on the mesh that was refined: its {n_old_v} vertices are "
             "not the refined mesh's first ones"
         )
+    if candidates is None:
+        # Without them, the children of opened regions outside their parent face
+        # would be extrapolated from it: a silent error of 1e-2 on smooth fields.
+        problem = getattr(getattr(refined, "solution", None), "problem", None)
+        regions = getattr(problem, "regions", None)
+        if regions is not None and getattr(problem, "topology", None) is not None:
+            if problem.topology.n_faces == mesh_old.t.shape[1]:
+                candidates = region_candidates(regions, mesh_old.t.shape[1])
     elem = basis_old.elem
     if basis_new is not None:
         if type(basis_new.elem) is not type(elem) or _scalar(basis_new.elem)[0].__class__ is not (

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import meshio
@@ -492,3 +493,16 @@ def test_bad_arguments_get_typed_errors_naming_them(tmp_path):
         with pytest.raises(FemAdaptError, match=message):
             call()
     assert not list(tmp_path.iterdir())  # and no file was written
+    # ... while real numbers of other types are still taken (a review of the checks).
+    from fractions import Fraction
+
+    half = solve(formulate(m, split, c=0.5)).objective
+    assert solve(formulate(m, split, c=Fraction(1, 2))).objective == half
+    assert solve(formulate(m, split, c=[Fraction(1, 2)] * n)).objective == half
+    assert refine_stable(m, split, c=Fraction(1, 2)).refined.solution.objective == (
+        refine_stable(m, split, c=0.5).refined.solution.objective
+    )
+    assert solve(formulate(m, split), "milp", time_limit=np.array(5.0)).optimal
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # float32 points had overflowed a cast
+        formulate((m.p.astype(np.float32), m.t), split)

@@ -259,6 +259,10 @@ def test_stable_refinement_transfer_uses_the_region_faces(monkeypatch):
     # README's plain call had transferred such an error silently.
     for refined in (r, second):
         assert np.abs(transfer_plan(refined, old_b, new_b).apply(u) - expected).max() < 1e-11
+    # A basis on another mesh is named as such (the default candidates had raised
+    # IndexError before that check).
+    with pytest.raises(InvalidProblemError, match="refined.parent names cell"):
+        transfer_plan(second, CellBasis(grid(2, 2), ElementQuad1()))
     with pytest.raises(InvalidProblemError, match="candidates"):
         transfer_plan(r, old_b, new_b, candidates=candidates[:-1])
 
