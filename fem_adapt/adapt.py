@@ -987,11 +987,19 @@ def _prepare_out(out, resume: bool) -> Path | None:
         raise AdaptError(f"cannot create {outdir}: {e}", round=0, stage="write") from e
     if not resume:
         # A fresh run must not leave rounds of an older, longer run behind.
-        for old in [
+        older = [
             *outdir.glob("round_[0-9][0-9][0-9]*.vtu"),
             *outdir.glob("round_[0-9][0-9][0-9]*.xdmf"),
             *(outdir / "state").glob("round_*.npz"),
-        ]:
+        ]
+        if older:
+            log.warning(
+                "%s holds an earlier run (%d round files): starting afresh replaces it "
+                "(resume=True, or --resume, continues it)",
+                outdir,
+                len(older),
+            )
+        for old in older:
             old.unlink(missing_ok=True)
     return outdir
 

@@ -829,6 +829,8 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                 print(f"round {stats['round']}")
             _print_stats(stats, stats["output"])
         also = [str(out_path)] if args.rounds > 1 else []
+        if Path(out_path).suffix.lower() == ".xdmf":  # meshio puts its data beside it
+            also.append(str(Path(out_path).with_suffix(".h5")))
         also += [p for p in (args.stats_json, args.png) if p]
         if also:
             print(f"{'also':<9}  {', '.join(also)}")

@@ -916,6 +916,7 @@ def stage_mesh(
         staged.discard()
         raise MeshWriteError(
             f"{path}: writing {fmt} files needs the Python package {e.name}"
+            + (" (pip install 'fem-adapt[xdmf]')" if fmt == "xdmf" else "")
         ) from e
     except (Exception, SystemExit) as e:
         staged.discard()

@@ -744,6 +744,19 @@ def test_bad_options_are_refused_before_the_first_solve(tmp_path, monkeypatch):
     assert solves == []
 
 
+def test_a_fresh_run_says_it_replaces_an_earlier_one(case, tmp_path, caplog):
+    """Reusing a folder without resume had deleted the earlier rounds unsaid."""
+    adapt(case.problem, case.mesh, rounds=3, out=tmp_path)
+    with caplog.at_level("WARNING", logger="fem_adapt"):
+        adapt(case.problem, case.mesh, rounds=2, out=tmp_path)
+    assert "holds an earlier run" in caplog.text and "replaces it" in caplog.text
+    assert not (tmp_path / "round_002.vtu").exists()
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="fem_adapt"):
+        adapt(case.problem, case.mesh, rounds=2, out=tmp_path / "new")
+    assert "earlier run" not in caplog.text
+
+
 def test_the_first_mesh_is_checked_as_read_mesh_checks_it(case):
     """A hanging vertex had surfaced as a refined mesh failing its check: a bug
     ('internal'), where the input was at fault."""

@@ -524,6 +524,18 @@ def test_cli_refine_writes_xdmf_that_load_state_continues(tmp_path):
     assert regions.n_regions > 0
 
 
+def test_cli_refine_names_the_xdmf_data_file_it_writes(tmp_path, capsys):
+    """The summary had said only 'written out.xdmf'; its data sit in out.h5."""
+    from fem_adapt.io import write_mesh
+
+    src = tmp_path / "in.vtu"
+    write_mesh(src, grid(6, 6))
+    out = tmp_path / "out.xdmf"
+    assert main(["refine", str(src), "-o", str(out), "--split-where", "x < 0.4"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert any(line.startswith("also") and str(out.with_suffix(".h5")) in line for line in lines)
+
+
 def test_cli_rounds_stable_and_simple(tmp_path):
     src = tmp_path / "in.vtu"
     from fem_adapt.io import write_mesh
