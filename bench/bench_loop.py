@@ -120,7 +120,7 @@ def rounds_table(result, parts, min_elements: int) -> list[str]:
         "| round | elements | DOFs | refined to | solve s | estimate s | mark s | refine s"
         " (formulate + refinement solve + apply) | validate s | transfer s |"
         " (refine + transfer) / solve | (formulate + apply + transfer) / solve |"
-        " formulate + apply us/new elem | transfer us/new elem | solve us/elem |"
+        " formulate + apply us/refined elem | transfer us/refined elem | solve us/elem |"
     )
     lines = [head, "|" + "---|" * 15]
     for r in result.rows:
@@ -156,13 +156,22 @@ def replay_table(
     head = (
         "| round | elements | refined to | solve s (min of runs) | refine + transfer s"
         " (min) | formulate / refinement solve / apply / transfer s | ratio |"
-        " refine + transfer us/new elem |"
+        " refine + transfer us/refined elem |"
     )
     lines = [head, "|" + "---|" * 8]
     step = stable_step if stable else simple_step
-    for k, (mesh, split, history, previous) in sorted(inputs.items()):
+    for k, (saved, split, history, previous) in sorted(inputs.items()):
         solves, totals, parts = [], [], []
         for _ in range(repeats):
+            # A fresh mesh each run, as the loop's rounds have: scikit-fem keeps what
+            # it computes on a mesh (facets, mappings), and a solve on a mesh solved
+            # before had taken 35-40% less time (a review of this bench).
+            mesh = type(saved)(
+                saved.p.copy(),
+                saved.t.copy(),
+                _boundaries=saved._boundaries,
+                _subdomains=saved._subdomains,
+            )
             t0 = time.perf_counter()
             fe = case.problem.solve(mesh)
             t1 = time.perf_counter()
@@ -284,8 +293,11 @@ def main() -> None:
         "",
         "Each kept round of the simple run again, on the same mesh and S: the FE solve"
         " (assembly + SuperLU), then formulate + refinement solve + apply + transfer,"
-        " three times in turn; the minimum of each side is kept (single timings on this"
-        " shared machine vary by up to 2x).",
+        " three times in turn, each time on a fresh copy of the mesh (as the loop's"
+        " rounds are: scikit-fem caches what it computes on a mesh); the minimum of each"
+        " side is kept (single timings on this shared machine vary by up to 2x)."
+        " Validation (`validate_refinement`, on by default in the loop) is not counted;"
+        " the loop table above reports it.",
         "",
         *replay_table(simple.inputs),
         "",
