@@ -47,13 +47,13 @@ from skfem import MeshQuad1
 
 from .errors import EstimatorWarning, FemAdaptError, InvalidMeshError, InvalidProblemError
 from .estimate import ESTIMATORS, Indicators
-from .formulation import formulate
+from .formulation import as_topology, formulate
 from .mark import MARKINGS, Marking, mark
 from .solve import solve as solve_refinement
 from .templates import MeshHistory, RefinedMesh, apply_refinement
 from .topology import quad_topology
 from .transfer import region_candidates, transfer_plan
-from .validate import _check_folds, validate_refinement
+from .validate import validate_refinement
 
 __all__ = [
     "COLUMNS",
@@ -826,14 +826,9 @@ def _check_input_mesh(mesh, what: str) -> None:
     """Refuse a mesh the refinement cannot take (as :func:`fem_adapt.io.read_mesh`
     does): later, its faults would surface as a refined mesh failing its check,
     which the loop reports as a bug (``AdaptError.internal``)."""
-    t = getattr(mesh, "t", None)
-    if t is None or np.shape(t)[0] != 4:
-        raise InvalidMeshError(
-            f"{what} must be a MeshQuad1 (cells of shape (4, M)), got {type(mesh).__name__}"
-        )
     try:
-        _check_folds(quad_topology(mesh.p, mesh.t, check=True))
-    except InvalidMeshError as e:
+        as_topology(mesh)  # the cells' checks, and no hanging vertex
+    except (InvalidMeshError, InvalidProblemError) as e:
         raise InvalidMeshError(f"{what}: {e}") from None
 
 

@@ -722,12 +722,12 @@ def _write_su2(
 _LINE_FORMATS = frozenset({"vtu", "vtk", "xdmf", "gmsh", "gmsh22", "medit", "su2"})
 # Formats that store arbitrary named cell data.
 _DATA_FORMATS = frozenset({"vtu", "vtk", "xdmf"})
-# Formats meshio "writes" by silently dropping quads, or cannot write quads at all.
 # Formats meshio writes quads to without an error, but not readably.
 _UNREADABLE_QUAD_FORMATS = {
     "h5m": "meshio writes only the points of a quad mesh to h5m",
     "cgns": "meshio cannot read back the cgns files it writes",
 }
+# Formats meshio "writes" by silently dropping quads, or cannot write quads at all.
 _NO_QUAD_FORMATS = frozenset(
     {"stl", "off", "wkt", "svg", "dolfin-xml", "flac3d", "tetgen", "ugrid", "neuroglancer"}
 )
@@ -780,17 +780,17 @@ def _meshio_mesh(
         line_tags = np.concatenate([np.full(len(ids), tag, np.int32) for tag, ids in b_sets])
     untagged = 0 if fmt in ("gmsh", "gmsh22", "medit") else -1
     quad_tags = np.full(m, untagged, dtype=np.int32)
-    owner = np.full(m, -1, dtype=np.int64)
+    tagged = np.zeros(m, dtype=bool)
     for tag, ids in s_sets:  # an element in several subdomains keeps the last tag
-        both = ids[owner[ids] >= 0]
+        both = ids[tagged[ids]]
         if both.size and lines_fmt:
-            first = {t: n for t, n in s_labels.items()}
+            earlier = int(quad_tags[both[0]])
             dropped.append(
                 f"overlapping subdomains (one tag per cell: cell {both[0]} is in "
-                f"{first.get(int(quad_tags[both[0]]), int(quad_tags[both[0]]))!r} and "
-                f"{first.get(tag, tag)!r}, and keeps the second; {both.size} such cells)"
+                f"{s_labels.get(earlier, earlier)!r} and {s_labels.get(tag, tag)!r}, and keeps "
+                f"the second; {both.size} such cells)"
             )
-        owner[ids] = tag
+        tagged[ids] = True
         quad_tags[ids] = tag
 
     cells = [("quad", mesh.t.T.astype(np.int64))]

@@ -1028,11 +1028,7 @@ class TJoinCache:
         limit (a quarter of it, for the weights' later changes): one session of
         them all reached it near a few million quads.
         """
-        g = self.g
-        members = members.copy()
-        members[self.comp[g.boundary_node]] = False
-        finite = np.isfinite(weight)
-        units = np.where(finite, 2.0 * self.q * np.abs(np.where(finite, weight, 0.0)), 0.0)
+        units = 2.0 * self.q * np.abs(np.where(np.isfinite(weight), weight, 0.0))
         per_comp = np.bincount(self.edge_comp, weights=units, minlength=self.n_comp)
         ids = np.flatnonzero(members)
         chunk = np.floor(np.cumsum(per_comp[ids]) / (_SESSION_BIG / 4)).astype(np.int64)
@@ -1041,9 +1037,8 @@ class TJoinCache:
             mask = np.zeros(self.n_comp, dtype=bool)
             mask[ids[chunk == k]] = True
             edges, nodes, session = self._part(mask, weight, odd, localize=False)
-            node_comp = self.comp[nodes]
-            node_comp[-1] = self.comp[g.boundary_node]  # the boundary node: never a member
-            sessions.append((edges, nodes, session, mask, self.edge_comp[edges], node_comp))
+            # (The boundary node, last of nodes, is in no member component.)
+            sessions.append((edges, nodes, session, mask, self.edge_comp[edges], self.comp[nodes]))
         return sessions
 
     @staticmethod
@@ -1052,7 +1047,8 @@ class TJoinCache:
 
         The session sees T only there; elsewhere its weights are made
         non-negative, so that no default-taken negative edge puts T back.
-        Returns ``(edges, nodes, None, used)`` for those components.
+        Returns ``((edges, nodes, None), used)`` for those components, a part
+        and its T-join as :meth:`solve` keeps them.
         """
         edges, nodes, session, _, edge_comp, node_comp = kept
         e_in = inside[edge_comp]
@@ -1060,7 +1056,7 @@ class TJoinCache:
         w = weight[edges]
         w = np.where(e_in, w, np.abs(w))
         used = session.solve(w, odd[nodes] & n_in)
-        return edges[e_in], nodes[n_in], None, used[e_in]
+        return (edges[e_in], nodes[n_in], None), used[e_in]
 
     def _near(self, c: int, weight: np.ndarray, odd: np.ndarray, radius: float) -> np.ndarray:
         """A T-join of component ``c`` that re-solves only around what changed.
@@ -1171,8 +1167,8 @@ class TJoinCache:
         )
         # All parts first: a part that cannot be matched leaves the cache as it was.
         joins = [session.solve(weight[edges], odd[nodes]) for edges, nodes, session in parts]
-        for edges, nodes, none, used in small_kept:
-            parts.append((edges, nodes, none))
+        for part, used in small_kept:
+            parts.append(part)
             joins.append(used)
         near_joins = [self._near(c, weight, odd, near) for c in nearby]
         pw, pt, pu = self._proved

@@ -360,9 +360,13 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
         # would be extrapolated from it: a silent error of 1e-2 on smooth fields.
         problem = getattr(getattr(refined, "solution", None), "problem", None)
         regions = getattr(problem, "regions", None)
-        if regions is not None and getattr(problem, "topology", None) is not None:
-            if problem.topology.n_faces == mesh_old.t.shape[1]:
-                candidates = region_candidates(regions, mesh_old.t.shape[1])
+        n_old = mesh_old.t.shape[1]
+        if (
+            regions is not None
+            and getattr(problem, "topology", None) is not None
+            and (problem.topology.n_faces == n_old)
+        ):
+            candidates = region_candidates(regions, n_old)
     elem = basis_old.elem
     if basis_new is not None:
         if type(basis_new.elem) is not type(elem) or _scalar(basis_new.elem)[0].__class__ is not (
