@@ -1203,6 +1203,11 @@ class _Search:
         )
         self.scale = scale
         self.seed = None  # the first solve, from which the cache starts
+        # multiplied()'s buffer: its base, the edges it added to, its version,
+        # and the version the cache last solved (-1: another weight array).
+        self._buffer = self._buffer_base = self._buffer_edges = None
+        self._buffer_version = 0
+        self._cache_version = -1
         self._last_node = None  # (state, node(state))
 
     def node(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -1257,12 +1262,53 @@ class _Search:
         )
         return weight, odd, mandatory, constant
 
-    def tjoin(self, weight: np.ndarray, odd: np.ndarray, near: float | None = None) -> np.ndarray:
+    def multiplied(
+        self, base: np.ndarray, edges: np.ndarray, add: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``base`` (a node's weights) plus ``add`` at ``edges`` (repeats add up).
+
+        Written into one kept buffer, whose last additions are undone first when
+        ``base`` is the last call's too: a Lagrangian step touches the pair edges
+        only, and a copy of the whole graph's weights per step cost more than
+        the rest of the step's arithmetic. Returns the weights and, when the
+        base is the last call's, the edges whose weight may have changed since
+        (None otherwise), for :meth:`tjoin`'s ``moved``.
+        """
+        buf = self._buffer
+        if buf is None or buf.shape != base.shape:
+            buf = self._buffer = np.empty_like(base)
+            self._buffer_base = None
+        if self._buffer_base is base:
+            last = self._buffer_edges
+            buf[last] = base[last]
+        else:
+            np.copyto(buf, base)
+            last = None
+        np.add.at(buf, edges, add)
+        self._buffer_base, self._buffer_edges = base, edges
+        self._buffer_version += 1
+        return buf, None if last is None else np.concatenate([last, edges])
+
+    def tjoin(
+        self,
+        weight: np.ndarray,
+        odd: np.ndarray,
+        near: float | None = None,
+        moved: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Indices of a minimum T-join's edges (``inf`` weights are absent edges).
 
         With ``near``, large components may be re-solved only near their changes
         (:meth:`~fem_adapt.tjoin.TJoinCache.solve`): a T-join, not proved minimum.
+        ``moved``: from :meth:`multiplied`, with ``weight`` its buffer; passed
+        on to the cache only if the cache's last solve was of the buffer's
+        previous weights.
         """
+        hint = None
+        if moved is not None and weight is self._buffer:
+            if self._cache_version == self._buffer_version - 1:
+                hint = moved[moved < self.n_links]
+        self._cache_version = -1  # until a cache solve of this buffer succeeds
         # A loop changes no parity: it belongs in the T-join exactly when it pays.
         loops = self.loops[weight[self.loops] < 0]
         w = weight[: self.n_links]
@@ -1299,7 +1345,9 @@ class _Search:
                 if self.seed is not None:
                     self.session.seed(*self.seed)
             try:
-                used = np.flatnonzero(self.session.solve(w, odd, near=near))
+                used = np.flatnonzero(self.session.solve(w, odd, near=near, moved=hint))
+                if weight is self._buffer:
+                    self._cache_version = self._buffer_version
                 return np.concatenate([used, loops])
             except ValueError:
                 self.use_session = False  # weights off the session's grid: solve afresh
@@ -1316,7 +1364,7 @@ def _relaxation(
     weight, odd, mandatory, constant = search.node(state)
     plain_weight = weight
     r = problem.n_regions
-    ids = edges = None
+    ids = edges = moved = None
     mu_region = np.zeros(r)
     mu_constant = 0.0
     if mu is not None and r:
@@ -1324,18 +1372,19 @@ def _relaxation(
         keep = (state[ids // _PAIRS] == FREE) & np.isfinite(weight[edges])
         ids, edges = ids[keep], edges[keep]
         m = mu[ids]
-        weight = weight.copy()
-        np.add.at(weight, edges, m)
         mu_region = np.bincount(ids // _PAIRS, weights=m, minlength=r)
         # -mu * o_R: on the opening edge (o_R = 1 when it is used), or, with a
         # lambda pair (o_R = 1 - lambda dropped), a constant plus mu on lambda.
         lam, opening = search.lam, search.opening
-        has = np.flatnonzero((opening >= 0) & (mu_region != 0))
-        weight[opening[has]] -= mu_region[has]
-        has = np.flatnonzero((lam >= 0) & (opening < 0) & (mu_region != 0))
-        weight[lam[has]] += mu_region[has]
-        mu_constant = float(mu_region[has].sum())
-    used = search.tjoin(weight, odd, near)
+        with_opening = np.flatnonzero((opening >= 0) & (mu_region != 0))
+        with_lambda = np.flatnonzero((lam >= 0) & (opening < 0) & (mu_region != 0))
+        weight, moved = search.multiplied(
+            weight,
+            np.concatenate([edges, opening[with_opening], lam[with_lambda]]),
+            np.concatenate([m, -mu_region[with_opening], mu_region[with_lambda]]),
+        )
+        mu_constant = float(mu_region[with_lambda].sum())
+    used = search.tjoin(weight, odd, near, moved)
     split = mandatory.copy()
     labels = g.label[used]
     split[labels[labels >= 0]] = True

@@ -972,6 +972,9 @@ class TJoinCache:
         )
         self.weight: np.ndarray | None = None
         self.odd: np.ndarray | None = None
+        # Per component: holds an odd node (of the last T), its negative edges.
+        self._odd_live: np.ndarray | None = None
+        self._n_negative: np.ndarray | None = None
         self.used = np.zeros(g.u.size, dtype=bool)
         # The weights, T and T-join of the last exact solve of each component.
         self._proved = (g.weight.copy(), np.zeros(n, dtype=bool), np.zeros(g.u.size, dtype=bool))
@@ -992,6 +995,7 @@ class TJoinCache:
         self.weight = weight.copy()
         self.odd = odd.copy()
         self.odd[self.g.boundary_node] = False
+        self._n_negative = None
         self.used = used.copy()
         self._proved = (self.weight.copy(), self.odd.copy(), self.used.copy())
 
@@ -1097,7 +1101,13 @@ class TJoinCache:
         target[b] = False
         return session.solve(w, target) ^ kept
 
-    def solve(self, weight: np.ndarray, odd: np.ndarray, near: float | None = None) -> np.ndarray:
+    def solve(
+        self,
+        weight: np.ndarray,
+        odd: np.ndarray,
+        near: float | None = None,
+        moved: np.ndarray | None = None,
+    ) -> np.ndarray:
         """A (K,) bool mask of a minimum T-join's edges; as :meth:`TJoinSession.solve`.
 
         With ``near`` (a radius in edges), a large component that already has a
@@ -1105,25 +1115,44 @@ class TJoinCache:
         (:meth:`_near`): a T-join, not necessarily a minimum one, for a caller
         that only needs a good one (a subgradient step, a dive). The next solve
         without ``near`` matches such components whole again.
+
+        ``moved``, when given, promises that ``weight`` differs from the last
+        solve's only at these edges and ``odd`` not at all, so that no pass
+        over the whole graph looks for the changes (a Lagrangian step changes
+        a tenth of the edges at most).
         """
         g = self.g
-        odd = odd.copy()
-        odd[g.boundary_node] = False
+        hinted = moved is not None and self._n_negative is not None
+        if hinted:
+            moved = np.unique(moved[weight[moved] != self.weight[moved]])
+            odd = self.odd
+        else:
+            odd = odd.copy()
+            odd[g.boundary_node] = False
         changed = np.zeros(self.n_comp, dtype=bool)
         if self.weight is None:
             changed[:] = True
+        elif hinted:
+            changed[self.edge_comp[moved]] = True
         else:
             changed[self.edge_comp[weight != self.weight]] = True
             changed[self.comp[np.flatnonzero(odd != self.odd)]] = True
-            if near is None:
-                changed |= self.stale
+        if near is None and self.weight is not None:
+            changed |= self.stale
         changed[self.comp[g.boundary_node]] = False
         # A component without odd nodes or negative weights takes no edge. Most
         # components of a stable round are such (410k of 420k, a third of the
         # nodes, on an 8.2e5-quad L-shape round): no solver sees them.
-        live = np.zeros(self.n_comp, dtype=bool)
-        live[self.comp[np.flatnonzero(odd)]] = True
-        live[self.edge_comp[weight < 0]] = True
+        # (Kept only once the solves succeed: a failed one leaves the cache as it was.)
+        if hinted:  # T as before: only the negative weights that moved count again
+            odd_live, n_negative = self._odd_live, self._n_negative.copy()
+            turned = (weight[moved] < 0).astype(np.int64) - (self.weight[moved] < 0)
+            np.add.at(n_negative, self.edge_comp[moved], turned)
+        else:
+            odd_live = np.zeros(self.n_comp, dtype=bool)
+            odd_live[self.comp[np.flatnonzero(odd)]] = True
+            n_negative = np.bincount(self.edge_comp[weight < 0], minlength=self.n_comp)
+        live = odd_live | (n_negative > 0)
         empty = changed & ~live
         changed &= live
         ids = np.flatnonzero(changed)
@@ -1187,9 +1216,12 @@ class TJoinCache:
         self.stale[nearby] = True
         if self.weight is None:
             self.weight = weight.copy()
+        elif hinted:
+            self.weight[moved] = weight[moved]
         else:  # into the same buffer: a fresh one per solve costs its page faults again
             np.copyto(self.weight, weight)
         self.odd = odd
+        self._odd_live, self._n_negative = odd_live, n_negative
         self.solves += 1
         return self.used.copy()
 

@@ -118,6 +118,39 @@ def test_cache_near_solves_are_tjoins_and_the_next_exact_solve_is_minimum(graph,
                 assert float(weight[used].sum()) >= best - 1e-9
 
 
+@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@given(graphs(), st.integers(0, 2**31 - 1))
+def test_cache_told_which_weights_moved_equals_brute_force(graph, seed):
+    """Solves told the edges whose weight may have moved since the last solve
+    (with repeats and unmoved edges among them, T kept, as a Lagrangian step
+    gives them), near or exact, weigh what brute force finds; a solve that
+    cannot be matched leaves the hint relative to the last one that could."""
+    n_nodes, u, v, steps = graph
+    rng = np.random.default_rng(seed)
+    g = _strip_graph(graph)
+    solver = TJoinCache(g, 4, large=3)
+    odd = steps[0][1]
+    last = None  # the weights of the last solve that succeeded
+    for weight, _ in steps + steps[::-1]:
+        moved = None
+        if last is not None:
+            moved = np.flatnonzero(weight != last)
+            extra = rng.integers(0, u.size, size=3)
+            moved = np.concatenate([moved, moved, extra])
+        best = _brute_force(u, v, weight, odd, n_nodes)
+        for near in (1.0, None) if rng.random() < 0.5 else (None,):
+            if not np.isfinite(best):
+                with pytest.raises(_Unmatchable):
+                    solver.solve(weight, odd, near=near, moved=moved)
+                continue
+            used = solver.solve(weight, odd, near=near, moved=moved)
+            last, moved = weight, np.zeros(0, dtype=np.int64)
+            deg = np.bincount(u[used], minlength=n_nodes) + np.bincount(v[used], minlength=n_nodes)
+            assert np.array_equal((deg % 2 == 1)[:-1], odd[:-1])
+            if near is None:
+                assert float(weight[used].sum()) == pytest.approx(best)
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.integers(0, 2**31 - 1), st.sampled_from([True, False]))
 def test_session_follows_a_few_weight_changes_at_a_time(seed, localize):
