@@ -41,6 +41,8 @@ from math import lcm
 
 import numpy as np
 from scipy.optimize import Bounds, milp
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .errors import (
     InfeasibleRefinementError,
@@ -1006,6 +1008,9 @@ _DROP_DECAY = 0.7
 #: Radius (in edges) around a step's changes within which a subgradient step or a
 #: dive re-solves a large component (``TJoinCache.solve(near=...)``).
 _NEAR_RADIUS = 32.0
+# Lagrangian steps at the first node of a block's own search (its multipliers
+# come from the root's steps, which ascend all blocks at once).
+_BLOCK_ITERATIONS = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -1203,6 +1208,9 @@ class _Search:
         )
         self.scale = scale
         self.seed = None  # the first solve, from which the cache starts
+        # While a block of regions is searched on its own (_blocks): its mask.
+        self.block: np.ndarray | None = None
+        self._block_label: np.ndarray | None = None
         # multiplied()'s buffer: its base, the edges it added to, its version,
         # and the version the cache last solved (-1: another weight array).
         self._buffer = self._buffer_base = self._buffer_edges = None
@@ -1415,6 +1423,12 @@ def _relaxation(
             s = in_join[edges].astype(float) - opened[ids // _PAIRS]
             subgradient[ids] = s
             slack = np.bincount(ids // _PAIRS, weights=-mu[ids] * s, minlength=r)
+    if search.block is not None:
+        # A search of one block of regions: the others' rules, steps and slack
+        # are not its business (their multipliers stay as they are, at zero).
+        touched &= search.block
+        subgradient[~np.repeat(search.block, _PAIRS)] = 0.0
+        slack = np.where(search.block, slack, 0.0)
     exact = near is None or search.session is None or not search.session.stale.any()
     return _Relaxed(split, opened, x, value, lagrangian, touched, subgradient, slack, exact)
 
@@ -1529,6 +1543,57 @@ def _lagrange(
     return best_bound, best_mu, best
 
 
+def _blocks(search: _Search) -> np.ndarray:
+    """(R,) block of each region: regions linked through the components of the
+    search graph that their edges (grid, gadget, opening and mesh edges) lie in.
+
+    Without the boundary node the graph falls apart into components whose
+    minimum T-joins are independent, and a region's rules and multipliers
+    concern its own edges only: the relaxation, the rules and the objective are
+    sums over blocks, and so is the optimum.
+    """
+    if search._block_label is not None:
+        return search._block_label
+    g, r = search.g, search.problem.n_regions
+    inner = (g.u != g.boundary_node) & (g.v != g.boundary_node)
+    n = g.n_nodes
+    _, comp = connected_components(
+        coo_matrix((np.ones(int(inner.sum()), dtype=np.int8), (g.u[inner], g.v[inner])), (n, n)),
+        directed=False,
+    )
+    # ``u`` is the end that is no boundary node, but for edges between two
+    # boundary ends (none: the boundary is one node, and loops stay at X).
+    edge_comp = comp[np.where(g.u == g.boundary_node, g.v, g.u)]
+    own = np.flatnonzero(search.reg >= 0)
+    nine = search.nine
+    rows = np.repeat(np.arange(r), nine.shape[1])
+    cols = nine.ravel()
+    ok = cols >= 0
+    links_r = np.concatenate([search.reg[own], rows[ok]])
+    links_c = np.concatenate([edge_comp[own], edge_comp[cols[ok]]])
+    m = int(comp.max()) + 1
+    graph = coo_matrix(
+        (np.ones(links_r.size, dtype=np.int8), (links_r, r + links_c)), shape=(r + m, r + m)
+    )
+    _, label = connected_components(graph, directed=False)
+    search._block_label = label[:r]
+    # Each block's largest component, for the order of the blocks' searches.
+    size = np.bincount(comp, minlength=m)
+    search._block_size = np.zeros(int(label.max()) + 1, dtype=np.int64)
+    np.maximum.at(search._block_size, label[links_r], size[links_c])
+    return search._block_label
+
+
+def _gapped_blocks(search: _Search, out: _Relaxed) -> np.ndarray:
+    """The blocks (:func:`_blocks`) where ``out`` breaks a rule or keeps slack,
+    the one with the largest component first: its search then starts from the
+    root's solve of that component, and fixing it costs one solve more, where
+    searching it last would match it again when it starts and when it ends."""
+    label = _blocks(search)
+    gapped = np.unique(label[out.touched | (out.slack > 1e-9)])
+    return gapped[np.argsort(-search._block_size[gapped], kind="stable")]
+
+
 def _dive(search: _Search, state, out, fix, mu, on_feasible, steps: int) -> int:
     """Primal heuristic: set the regions that break the rules to ``fix``, solve again.
 
@@ -1584,6 +1649,7 @@ def solve_stable_tjoin(
     max_branch: int = 16,
     skip_frozen_dive: bool = True,
     repair_every: int = 20,
+    split_blocks: bool = True,
 ) -> StableSolution:
     """Exact stable solver: Lagrangian T-join bounds, branching on regions.
 
@@ -1641,6 +1707,13 @@ def solve_stable_tjoin(
         90 s. On 3e5-quad adaptive rounds the root bound is often the optimum and
         the root's dives miss it by a few units; the first child that keeps that
         bound finds it (9 nodes instead of 20).
+    split_blocks : bool
+        When the root's violations lie in several independent blocks of regions
+        (no component of the strip graph holds regions of two), search each
+        block on its own, the others held still, and put the blocks' optima
+        together. On the 7.9e5-quad adaptive L-shape rounds 39 nodes become 23
+        and 29 become 16 (a joint search branches on one block under every
+        branch of another). ``info["blocks"]`` counts the blocks searched.
 
     Returns
     -------
@@ -1663,6 +1736,9 @@ def solve_stable_tjoin(
             raise InvalidProblemError(f"{name} must be an integer >= {least}, got {value!r}")
     if not time_limit > 0:
         raise InvalidProblemError(f"time_limit must be positive, got {time_limit!r}")
+    for name, value in (("skip_frozen_dive", skip_frozen_dive), ("split_blocks", split_blocks)):
+        if not isinstance(value, (bool, np.bool_)):
+            raise InvalidProblemError(f"{name} must be True or False, got {value!r}")
     options = {
         "node_limit": node_limit,
         "root_iterations": root_iterations,
@@ -1671,6 +1747,7 @@ def solve_stable_tjoin(
         "max_branch": max_branch,
         "skip_frozen_dive": skip_frozen_dive,
         "repair_every": repair_every,
+        "split_blocks": bool(split_blocks),
     }
     if backend == "auto" and not _cost_unit(problem)[1]:
         bracketed = _solve_bracketed(problem, time_limit, options)
@@ -1751,6 +1828,7 @@ def _branch_and_bound(
     max_branch: int,
     skip_frozen_dive: bool,
     repair_every: int,
+    split_blocks: bool,
 ) -> StableSolution:
     import heapq
 
@@ -1801,117 +1879,183 @@ def _branch_and_bound(
             nodes += _dive(search, root_state, root_out, fix, zero, on_feasible, steps)
 
     counter = 0
-    # Among equal bounds the newest node first: a depth-first tie-break.
-    heap: list[tuple[float, int, np.ndarray, np.ndarray]] = [
-        (-np.inf, 0, problem.state.copy(), zero)
-    ]
-    root = True
     root_bound = -np.inf
-    while heap:
-        if nodes >= node_limit or time.perf_counter() - start > time_limit:
-            limited = True
-            break
-        lb, _, state, mu = heapq.heappop(heap)
-        if lb >= best_value - 1e-9:
-            continue
-        state = _propagate(problem, state)
-        if state is None:
-            if root:
-                raise InfeasibleRefinementError(
-                    "the y-regions' states contradict each other: no stable refinement",
-                    faces=problem.regions.faces.ravel(),
-                )
-            continue
-        try:
-            bound, mu, out = _lagrange(
-                search,
-                state,
-                mu,
-                best_value,
-                root_iterations if root else node_iterations,
-                on_feasible,
-                first=root_out if root and np.array_equal(state, root_state) else None,
-                rounded=rounded,
-                close=close,
-            )
-            nodes += 1
-            if (
-                not root
-                and slack_iterations
-                and not out.touched.any()
-                and rounded(bound) < best_value - 1e-9
-            ):
-                # The refinement obeys the rules; only the multipliers' slack keeps
-                # the bound low. A few steps lower them, where branching on the
-                # slack regions would split the node into up to max_branch + 1.
-                more = _lagrange(
+
+    def explore(state0: np.ndarray, mu0: np.ndarray, first_iterations: int, split_blocks: bool):
+        """Best-first search from ``state0``: the incumbent ends in ``best``.
+
+        Returns the smallest bound of the nodes left open (``best_value`` when
+        none) and, when ``split_blocks`` and the first node's violations lie in
+        several independent blocks of regions, that node ``(state, mu, out,
+        bound)`` instead of its children (see :func:`_blocks`).
+        """
+        nonlocal counter, nodes, limited, root_bound
+        # Among equal bounds the newest node first: a depth-first tie-break.
+        heap: list[tuple[float, int, np.ndarray, np.ndarray]] = [(-np.inf, 0, state0, mu0)]
+        first = True
+        while heap:
+            if nodes >= node_limit or time.perf_counter() - start > time_limit:
+                limited = True
+                break
+            lb, _, state, mu = heapq.heappop(heap)
+            if lb >= best_value - 1e-9:
+                continue
+            state = _propagate(problem, state)
+            if state is None:
+                if first:
+                    raise InfeasibleRefinementError(
+                        "the y-regions' states contradict each other: no stable refinement",
+                        faces=problem.regions.faces.ravel(),
+                    )
+                continue
+            try:
+                bound, mu, out = _lagrange(
                     search,
                     state,
                     mu,
                     best_value,
-                    slack_iterations,
+                    first_iterations if first else node_iterations,
                     on_feasible,
-                    first=out,
+                    first=root_out
+                    if first and search.block is None and np.array_equal(state, root_state)
+                    else None,
                     rounded=rounded,
                     close=close,
                 )
-                if more[0] > bound:
-                    bound, mu, out = more
-        except _Unmatchable:
-            if root:
-                raise InfeasibleRefinementError(
-                    "no stable refinement satisfies the constraints",
-                    edges=np.flatnonzero(problem.base.mandatory | problem.base.forbidden),
-                ) from None
-            continue
-        bound = rounded(bound)
-        if root:
-            root_bound = bound
-        # A node that keeps its parent's bound is where the optimum most likely
-        # sits; one that is pruned anyway cannot improve the incumbent.
-        if (
-            out.touched.any()
-            and repair_every
-            and bound < best_value - 1e-9
-            and (root or nodes % repair_every == 0 or bound <= lb)
-        ):
-            for fix in (OPEN, FROZEN):
-                _dive(search, state, out, fix, mu, on_feasible, 4)
-        log.debug(
-            "stable node %d: bound %.3f (parent %.3f), incumbent %.3f, %d regions break rules, "
-            "%.2f s",
-            nodes,
-            bound,
-            lb,
-            best_value,
-            int(out.touched.sum()),
-            time.perf_counter() - start,
-        )
-        root = False
-        bound = max(bound, lb)  # the parent's bound holds for its children too
-        if bound >= best_value - 1e-9:
-            continue
-        if out.touched.any():
-            score = np.bincount(
-                np.arange(r * _PAIRS) // _PAIRS, weights=np.maximum(out.subgradient, 0), minlength=r
-            )
-            candidates = np.flatnonzero(out.touched)
-            candidates = candidates[np.argsort(-score[candidates], kind="stable")]
-        else:
-            # A refinement that obeys the rules but whose multipliers keep slack.
-            candidates = np.flatnonzero(out.slack > 1e-9)
-            candidates = candidates[np.argsort(-out.slack[candidates], kind="stable")]
-            if candidates.size == 0:  # pragma: no cover - then bound == value
+                nodes += 1
+                if (
+                    not first
+                    and slack_iterations
+                    and not out.touched.any()
+                    and rounded(bound) < best_value - 1e-9
+                ):
+                    # The refinement obeys the rules; only the multipliers' slack keeps
+                    # the bound low. A few steps lower them, where branching on the
+                    # slack regions would split the node into up to max_branch + 1.
+                    more = _lagrange(
+                        search,
+                        state,
+                        mu,
+                        best_value,
+                        slack_iterations,
+                        on_feasible,
+                        first=out,
+                        rounded=rounded,
+                        close=close,
+                    )
+                    if more[0] > bound:
+                        bound, mu, out = more
+            except _Unmatchable:
+                if first and search.block is None:
+                    raise InfeasibleRefinementError(
+                        "no stable refinement satisfies the constraints",
+                        edges=np.flatnonzero(problem.base.mandatory | problem.base.forbidden),
+                    ) from None
                 continue
-        prefix = state.copy()
-        for j in candidates[:max_branch]:
-            child = prefix.copy()
-            child[j] = FROZEN
+            bound = rounded(bound)
+            if first and search.block is None:
+                root_bound = bound
+            # A node that keeps its parent's bound is where the optimum most likely
+            # sits; one that is pruned anyway cannot improve the incumbent.
+            if (
+                out.touched.any()
+                and repair_every
+                and bound < best_value - 1e-9
+                and (first or nodes % repair_every == 0 or bound <= lb)
+            ):
+                for fix in (OPEN, FROZEN):
+                    _dive(search, state, out, fix, mu, on_feasible, 4)
+            log.debug(
+                "stable node %d: bound %.3f (parent %.3f), incumbent %.3f, %d regions break "
+                "rules, %.2f s",
+                nodes,
+                bound,
+                lb,
+                best_value,
+                int(out.touched.sum()),
+                time.perf_counter() - start,
+            )
+            bound = max(bound, lb)  # the parent's bound holds for its children too
+            if bound >= best_value - 1e-9:
+                first = False
+                continue
+            if first and split_blocks and len(_gapped_blocks(search, out)) > 1:
+                return best_value, (state, mu, out, bound)
+            first = False
+            if out.touched.any():
+                score = np.bincount(
+                    np.arange(r * _PAIRS) // _PAIRS,
+                    weights=np.maximum(out.subgradient, 0),
+                    minlength=r,
+                )
+                candidates = np.flatnonzero(out.touched)
+                candidates = candidates[np.argsort(-score[candidates], kind="stable")]
+            else:
+                # A refinement that obeys the rules but whose multipliers keep slack.
+                candidates = np.flatnonzero(out.slack > 1e-9)
+                candidates = candidates[np.argsort(-out.slack[candidates], kind="stable")]
+                if candidates.size == 0:  # pragma: no cover - then bound == value
+                    continue
+            prefix = state.copy()
+            for j in candidates[:max_branch]:
+                child = prefix.copy()
+                child[j] = FROZEN
+                counter += 1
+                heapq.heappush(heap, (bound, -counter, child, mu))
+                prefix[j] = OPEN
             counter += 1
-            heapq.heappush(heap, (bound, -counter, child, mu))
-            prefix[j] = OPEN
-        counter += 1
-        heapq.heappush(heap, (bound, -counter, prefix, mu))
+            heapq.heappush(heap, (bound, -counter, prefix, mu))
+        open_bounds = [lb for lb, _, _, _ in heap if lb < best_value]
+        return min([best_value, *open_bounds]), None
+
+    bound, split = explore(problem.state.copy(), zero, root_iterations, split_blocks)
+    blocks_searched = 0
+    if split is not None:
+        # The root's violations lie in independent blocks of regions (no strip
+        # graph component holds regions of two), so the optimum is each block's
+        # optimum: each is searched on its own, the others held still (their
+        # multipliers at zero, the finished ones fixed at their optimum). A joint
+        # search branches on one block under every branch of another, solving
+        # the same sub-searches again and again.
+        state0, mu0, out0, bound0 = split
+        label = _blocks(search)
+        gapped = _gapped_blocks(search, out0)
+        free = state0 == FREE
+        fixed = state0.copy()
+        # The other blocks obey the rules without slack: this refinement is their optimum.
+        settled = free & ~np.isin(label, gapped)
+        fixed[settled] = np.where(out0.opened[settled], OPEN, FROZEN)
+        joint = best, best_value  # the dives' incumbent, kept if a block search stops short
+        gap = 0.0
+        for b in gapped.tolist():
+            mask = label == b
+            search.block = mask
+            best, best_value = None, np.inf
+            mu_block = np.where(np.repeat(mask, _PAIRS), mu0, 0.0)
+            try:
+                # (Its first relaxation is exact: every other component, stale
+                # after the root's local steps or not, is then matched exactly and
+                # stays so, so values within the block's search compare.)
+                block_bound, _ = explore(fixed, mu_block, _BLOCK_ITERATIONS, False)
+            finally:
+                search.block = None
+            blocks_searched += 1
+            if best is None:
+                break
+            take = mask & free
+            fixed[take] = np.where(best[1][take], OPEN, FROZEN)
+            gap += best_value - min(block_bound, best_value)
+        else:
+            final_state = _propagate(problem, fixed)
+            final = None if final_state is None else _relaxation(search, final_state)
+            if final is None or final.touched.any():  # pragma: no cover - invariant
+                raise SolverError("internal error: the blocks' optima do not fit together")
+            best_value, best = final.value, (final.split, final.opened, final.x)
+            bound = best_value - gap
+            joint = None
+        if joint is not None:  # a block search found nothing within the limits
+            best, best_value = joint
+            bound = bound0
     if best is None:
         if limited:
             raise SolverError(
@@ -1919,8 +2063,7 @@ def _branch_and_bound(
                 f"{time_limit} s"
             )
         raise InfeasibleRefinementError("no stable refinement satisfies the constraints")
-    open_bounds = [lb for lb, _, _, _ in heap if lb < best_value]
-    bound = min([best_value, *open_bounds]) if limited else best_value
+    bound = min(bound, best_value) if limited else best_value
     if not exact_unit:
         # The relaxations matched rounded weights: no bound is proved.
         bound, limited = -np.inf, True
@@ -1936,7 +2079,7 @@ def _branch_and_bound(
         optimal=not limited,
         bound=bound,
         nodes=nodes,
-        info={"regions": r, "root_bound": float(root_bound)},
+        info={"regions": r, "root_bound": float(root_bound), "blocks": blocks_searched},
     )
 
 

@@ -101,6 +101,113 @@ def test_stable_tjoin_equals_milp_over_rounds(kind, size, rounds, seed):
         mesh, history, regions = out.mesh, out.history, out.regions
 
 
+def _two_fronts(n: int, radius: float, c: float, centre=(0.4, 0.47), shift=(0.0, 0.0)):
+    """Round 3 of a circle's rim refined on two unconnected n x n grids, and of
+    a boundary segment on a third: their strip graphs share no component, so
+    the regions form independent blocks (the segment's without violations at
+    the root). Returns the round's mesh, history and problem."""
+    from skfem import MeshQuad1
+
+    m = grid(n, n)
+    shifts = np.array([[0.0, 2.0, 4.0], [0.0, 0.0, 0.0]])
+    mesh = MeshQuad1(
+        np.hstack([m.p + shifts[:, [k]] for k in range(3)]),
+        np.hstack([m.t + k * m.p.shape[1] for k in range(3)]),
+    )
+    history, regions = None, None
+    for k in range(3):
+        topo = quad_topology(mesh.p, mesh.t)
+        px, py = topo.p
+        right = (px > 1.5) & (px < 3.5)
+        x = np.where(right, px - 2.0 - shift[0], px)
+        y = np.where(right, py - shift[1], py)
+        inside = np.hypot(x - centre[0], y - centre[1]) < radius
+        ends = topo.edges
+        split = (inside[ends[0]] != inside[ends[1]]) & (px[ends] < 3.5).all(axis=0)
+        on_segment = (py[ends] == 0).all(axis=0) & (px[ends] > 4.3).all(axis=0)
+        split |= on_segment & (px[ends] < 4.6).all(axis=0)
+        problem = formulate_stable(mesh, split, c=c, history=history, regions=regions)
+        if k == 2:
+            return mesh, history, problem
+        out = apply_stable(mesh, solve_stable_tjoin(problem), history=history)
+        mesh, history, regions = out.mesh, out.history, out.regions
+
+
+def test_independent_blocks_are_searched_apart_and_agree_with_the_milp_and_the_joint_search(
+    monkeypatch,
+):
+    import fem_adapt.stable as stable
+
+    mesh, history, problem = _two_fronts(10, 0.3, 1.5)
+    # Within a block's search the other blocks' multipliers are zero, so that their
+    # part of every bound equals their part of every value (the two compare).
+    relax, seen = stable._relaxation, []
+
+    def checked(search, state, mu=None, near=None):
+        if search.block is not None and mu is not None:
+            seen.append(bool(np.all(mu[~np.repeat(search.block, stable._PAIRS)] == 0)))
+        return relax(search, state, mu, near)
+
+    monkeypatch.setattr(stable, "_relaxation", checked)
+    fast = solve_stable_tjoin(problem)
+    assert fast.info["blocks"] >= 2  # the root's violations lie in both grids
+    assert seen and all(seen)
+    monkeypatch.undo()
+    joint = solve_stable_tjoin(problem, split_blocks=False)
+    assert joint.info["blocks"] == 0
+    ref = solve_stable_milp(problem)
+    assert fast.optimal and joint.optimal and ref.optimal
+    assert fast.objective == pytest.approx(ref.objective, abs=1e-6)
+    assert joint.objective == pytest.approx(ref.objective, abs=1e-6)
+    assert fast.bound == pytest.approx(fast.objective)
+    assert evaluate_stable(problem, fast.split, fast.opened, fast.grid_x)[0] == pytest.approx(
+        fast.objective
+    )
+    out = apply_stable(mesh, fast, history=history)
+    # Raises if the refined mesh is not valid, conforming and all-quad, or leaves S unsplit.
+    validate_refinement(
+        out.refined,
+        reference=mesh,
+        mandatory_pairs=problem.topology.edges[:, problem.base.mandatory].T,
+    )
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_block_search_equals_the_joint_search_on_varied_fronts(seed):
+    """Other radii, penalties and offsets between the two grids' fronts (both
+    searches are exact, and the joint one is checked against the MIP above)."""
+    rng = np.random.default_rng(seed)
+    _, _, problem = _two_fronts(
+        int(rng.integers(8, 12)),
+        float(rng.uniform(0.22, 0.36)),
+        float(rng.choice([0.5, 1.0, 2.0])),
+        shift=tuple(rng.uniform(-0.08, 0.08, size=2)),
+    )
+    fast = solve_stable_tjoin(problem)
+    joint = solve_stable_tjoin(problem, split_blocks=False)
+    assert fast.optimal and joint.optimal
+    assert fast.objective == pytest.approx(joint.objective, abs=1e-6)
+    assert evaluate_stable(problem, fast.split, fast.opened, fast.grid_x)[0] == pytest.approx(
+        fast.objective
+    )
+
+
+def test_a_block_search_stopped_short_returns_a_refinement_and_a_valid_bound():
+    _, _, problem = _two_fronts(10, 0.3, 1.5)
+    best = solve_stable_tjoin(problem).objective
+    seen = set()
+    for limit in range(2, 12):
+        sol = solve_stable_tjoin(problem, node_limit=limit)
+        seen.add(sol.info["blocks"])
+        assert sol.bound <= best + 1e-9 <= sol.objective + 2e-9
+        assert evaluate_stable(problem, sol.split, sol.opened, sol.grid_x)[0] == pytest.approx(
+            sol.objective
+        )
+        if not sol.optimal:
+            assert sol.bound < sol.objective
+    assert max(seen) >= 1  # some limit stopped inside the blocks' searches
+
+
 def _circle_front_problem(n: int, c: float, rounds: int, last=None):
     """Round ``rounds`` of edges crossing a fixed circle: a dense front of y-regions.
 
