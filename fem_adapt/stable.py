@@ -1011,6 +1011,8 @@ _NEAR_RADIUS = 32.0
 # Lagrangian steps at the first node of a block's own search (its multipliers
 # come from the root's steps, which ascend all blocks at once).
 _BLOCK_ITERATIONS = 2
+# split_blocks="auto": the root's gap (in cost units) from which blocks are split.
+_SPLIT_GAP_UNITS = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -1425,10 +1427,15 @@ def _relaxation(
             slack = np.bincount(ids // _PAIRS, weights=-mu[ids] * s, minlength=r)
     if search.block is not None:
         # A search of one block of regions: the others' rules, steps and slack
-        # are not its business (their multipliers stay as they are, at zero).
+        # are not its business. Their multipliers stay as they are, and their
+        # terms leave the bound (the Lagrangian is the value minus every
+        # region's slack), which is then this block's Lagrangian plus the others'
+        # values: it compares with the values of this search's refinements.
+        outside = ~search.block
+        lagrangian += float(slack[outside].sum())
         touched &= search.block
-        subgradient[~np.repeat(search.block, _PAIRS)] = 0.0
-        slack = np.where(search.block, slack, 0.0)
+        subgradient[np.repeat(outside, _PAIRS)] = 0.0
+        slack = np.where(outside, 0.0, slack)
     exact = near is None or search.session is None or not search.session.stale.any()
     return _Relaxed(split, opened, x, value, lagrangian, touched, subgradient, slack, exact)
 
@@ -1649,7 +1656,7 @@ def solve_stable_tjoin(
     max_branch: int = 16,
     skip_frozen_dive: bool = True,
     repair_every: int = 20,
-    split_blocks: bool = True,
+    split_blocks: bool | str = "auto",
 ) -> StableSolution:
     """Exact stable solver: Lagrangian T-join bounds, branching on regions.
 
@@ -1707,13 +1714,17 @@ def solve_stable_tjoin(
         90 s. On 3e5-quad adaptive rounds the root bound is often the optimum and
         the root's dives miss it by a few units; the first child that keeps that
         bound finds it (9 nodes instead of 20).
-    split_blocks : bool
+    split_blocks : {"auto", True, False}
         When the root's violations lie in several independent blocks of regions
         (no component of the strip graph holds regions of two), search each
         block on its own, the others held still, and put the blocks' optima
-        together. On the 7.9e5-quad adaptive L-shape rounds 39 nodes become 23
+        together: on the 7.9e5-quad adaptive L-shape rounds 39 nodes become 23
         and 29 become 16 (a joint search branches on one block under every
-        branch of another). ``info["blocks"]`` counts the blocks searched.
+        branch of another). Each block's search costs a few relaxations to
+        start, so ``"auto"`` splits only when the root leaves a gap of at least
+        ``_SPLIT_GAP_UNITS`` cost units (the 7.9e5-quad rounds: 21 and 23; rounds
+        that a joint search closes in 6 to 9 nodes: 2 to 14, where splitting took
+        20% longer). ``info["blocks"]`` counts the blocks searched.
 
     Returns
     -------
@@ -1736,9 +1747,14 @@ def solve_stable_tjoin(
             raise InvalidProblemError(f"{name} must be an integer >= {least}, got {value!r}")
     if not time_limit > 0:
         raise InvalidProblemError(f"time_limit must be positive, got {time_limit!r}")
-    for name, value in (("skip_frozen_dive", skip_frozen_dive), ("split_blocks", split_blocks)):
-        if not isinstance(value, (bool, np.bool_)):
-            raise InvalidProblemError(f"{name} must be True or False, got {value!r}")
+    if not isinstance(skip_frozen_dive, (bool, np.bool_)):
+        raise InvalidProblemError(
+            f"skip_frozen_dive must be True or False, got {skip_frozen_dive!r}"
+        )
+    if not (isinstance(split_blocks, (bool, np.bool_)) or split_blocks == "auto"):
+        raise InvalidProblemError(
+            f"split_blocks must be 'auto', True or False, got {split_blocks!r}"
+        )
     options = {
         "node_limit": node_limit,
         "root_iterations": root_iterations,
@@ -1747,7 +1763,7 @@ def solve_stable_tjoin(
         "max_branch": max_branch,
         "skip_frozen_dive": skip_frozen_dive,
         "repair_every": repair_every,
-        "split_blocks": bool(split_blocks),
+        "split_blocks": split_blocks if split_blocks == "auto" else bool(split_blocks),
     }
     if backend == "auto" and not _cost_unit(problem)[1]:
         bracketed = _solve_bracketed(problem, time_limit, options)
@@ -1828,7 +1844,7 @@ def _branch_and_bound(
     max_branch: int,
     skip_frozen_dive: bool,
     repair_every: int,
-    split_blocks: bool,
+    split_blocks: bool | str,
 ) -> StableSolution:
     import heapq
 
@@ -1881,11 +1897,11 @@ def _branch_and_bound(
     counter = 0
     root_bound = -np.inf
 
-    def explore(state0: np.ndarray, mu0: np.ndarray, first_iterations: int, split_blocks: bool):
+    def explore(state0: np.ndarray, mu0: np.ndarray, first_iterations: int, may_split: bool):
         """Best-first search from ``state0``: the incumbent ends in ``best``.
 
         Returns the smallest bound of the nodes left open (``best_value`` when
-        none) and, when ``split_blocks`` and the first node's violations lie in
+        none) and, when ``may_split`` and the first node's violations lie in
         several independent blocks of regions, that node ``(state, mu, out,
         bound)`` instead of its children (see :func:`_blocks`).
         """
@@ -1979,7 +1995,10 @@ def _branch_and_bound(
             if bound >= best_value - 1e-9:
                 first = False
                 continue
-            if first and split_blocks and len(_gapped_blocks(search, out)) > 1:
+            wide = split_blocks is True or (
+                split_blocks == "auto" and best_value - bound >= _SPLIT_GAP_UNITS / unit - 1e-9
+            )
+            if first and may_split and wide and len(_gapped_blocks(search, out)) > 1:
                 return best_value, (state, mu, out, bound)
             first = False
             if out.touched.any():
@@ -2008,20 +2027,20 @@ def _branch_and_bound(
         open_bounds = [lb for lb, _, _, _ in heap if lb < best_value]
         return min([best_value, *open_bounds]), None
 
-    bound, split = explore(problem.state.copy(), zero, root_iterations, split_blocks)
+    bound, split = explore(problem.state.copy(), zero, root_iterations, True)
     blocks_searched = 0
     if split is not None:
         # The root's violations lie in independent blocks of regions (no strip
         # graph component holds regions of two), so the optimum is each block's
         # optimum: each is searched on its own, the others held still (their
-        # multipliers at zero, the finished ones fixed at their optimum). A joint
-        # search branches on one block under every branch of another, solving
-        # the same sub-searches again and again.
+        # multipliers as the root left them, the finished ones fixed at their
+        # optimum). A joint search branches on one block under every branch of
+        # another, solving the same sub-searches again and again.
         state0, mu0, out0, bound0 = split
         label = _blocks(search)
         gapped = _gapped_blocks(search, out0)
         free = state0 == FREE
-        fixed = state0.copy()
+        fixed = state0.copy()  # each block's optimum, put together at the end
         # The other blocks obey the rules without slack: this refinement is their optimum.
         settled = free & ~np.isin(label, gapped)
         fixed[settled] = np.where(out0.opened[settled], OPEN, FROZEN)
@@ -2031,12 +2050,13 @@ def _branch_and_bound(
             mask = label == b
             search.block = mask
             best, best_value = None, np.inf
-            mu_block = np.where(np.repeat(mask, _PAIRS), mu0, 0.0)
             try:
-                # (Its first relaxation is exact: every other component, stale
-                # after the root's local steps or not, is then matched exactly and
-                # stays so, so values within the block's search compare.)
-                block_bound, _ = explore(fixed, mu_block, _BLOCK_ITERATIONS, False)
+                # Every search starts from the root's state, so that the other
+                # blocks' components keep their matching (fixing a finished block
+                # would match it again at the next start). Its first relaxation
+                # is exact: every other component, stale after local steps or
+                # not, is then matched exactly and stays so, and values compare.
+                block_bound, _ = explore(state0, mu0, _BLOCK_ITERATIONS, False)
             finally:
                 search.block = None
             blocks_searched += 1

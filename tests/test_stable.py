@@ -139,19 +139,28 @@ def test_independent_blocks_are_searched_apart_and_agree_with_the_milp_and_the_j
     import fem_adapt.stable as stable
 
     mesh, history, problem = _two_fronts(10, 0.3, 1.5)
-    # Within a block's search the other blocks' multipliers are zero, so that their
-    # part of every bound equals their part of every value (the two compare).
+    # Within a block's search the other blocks' multipliers stay as the root left
+    # them, and their terms leave every bound: it is the value less the block's
+    # own slack (so that bounds and values compare).
     relax, seen = stable._relaxation, []
 
     def checked(search, state, mu=None, near=None):
+        out = relax(search, state, mu, near)
         if search.block is not None and mu is not None:
-            seen.append(bool(np.all(mu[~np.repeat(search.block, stable._PAIRS)] == 0)))
-        return relax(search, state, mu, near)
+            if search.block.any() and (~search.block).any():
+                outside = np.repeat(~search.block, stable._PAIRS)
+                excess = out.value - out.slack.sum() - out.bound
+                seen.append((id(search.block), mu[outside].copy(), excess))
+        return out
 
     monkeypatch.setattr(stable, "_relaxation", checked)
-    fast = solve_stable_tjoin(problem)
+    fast = solve_stable_tjoin(problem, split_blocks=True)
     assert fast.info["blocks"] >= 2  # the root's violations lie in both grids
-    assert seen and all(seen)
+    assert seen
+    first = {}
+    for block, mu_outside, excess in seen:
+        assert excess == pytest.approx(0.0, abs=1e-9)
+        assert np.array_equal(mu_outside, first.setdefault(block, mu_outside))
     monkeypatch.undo()
     joint = solve_stable_tjoin(problem, split_blocks=False)
     assert joint.info["blocks"] == 0
@@ -183,7 +192,7 @@ def test_block_search_equals_the_joint_search_on_varied_fronts(seed):
         float(rng.choice([0.5, 1.0, 2.0])),
         shift=tuple(rng.uniform(-0.08, 0.08, size=2)),
     )
-    fast = solve_stable_tjoin(problem)
+    fast = solve_stable_tjoin(problem, split_blocks=True)
     joint = solve_stable_tjoin(problem, split_blocks=False)
     assert fast.optimal and joint.optimal
     assert fast.objective == pytest.approx(joint.objective, abs=1e-6)
@@ -194,10 +203,10 @@ def test_block_search_equals_the_joint_search_on_varied_fronts(seed):
 
 def test_a_block_search_stopped_short_returns_a_refinement_and_a_valid_bound():
     _, _, problem = _two_fronts(10, 0.3, 1.5)
-    best = solve_stable_tjoin(problem).objective
+    best = solve_stable_tjoin(problem, split_blocks=True).objective
     seen = set()
     for limit in range(2, 12):
-        sol = solve_stable_tjoin(problem, node_limit=limit)
+        sol = solve_stable_tjoin(problem, node_limit=limit, split_blocks=True)
         seen.add(sol.info["blocks"])
         assert sol.bound <= best + 1e-9 <= sol.objective + 2e-9
         assert evaluate_stable(problem, sol.split, sol.opened, sol.grid_x)[0] == pytest.approx(
@@ -206,6 +215,18 @@ def test_a_block_search_stopped_short_returns_a_refinement_and_a_valid_bound():
         if not sol.optimal:
             assert sol.bound < sol.objective
     assert max(seen) >= 1  # some limit stopped inside the blocks' searches
+
+
+def test_split_blocks_auto_splits_only_a_wide_root_gap_and_is_checked():
+    _, _, problem = _two_fronts(10, 0.3, 1.5)
+    auto = solve_stable_tjoin(problem)
+    split = solve_stable_tjoin(problem, split_blocks=True)
+    assert split.info["blocks"] >= 2
+    # This root leaves a gap of a few units (under _SPLIT_GAP_UNITS): a joint search.
+    assert auto.info["blocks"] == 0
+    assert auto.objective == pytest.approx(split.objective)
+    with pytest.raises(InvalidProblemError, match="split_blocks must be 'auto', True or False"):
+        solve_stable_tjoin(problem, split_blocks="yes")
 
 
 def _circle_front_problem(n: int, c: float, rounds: int, last=None):
