@@ -1213,6 +1213,7 @@ class _Search:
         # While a block of regions is searched on its own (_blocks): its mask.
         self.block: np.ndarray | None = None
         self._block_label: np.ndarray | None = None
+        self._block_size: np.ndarray | None = None  # each block's largest component
         # multiplied()'s buffer: its base, the edges it added to, its version,
         # and the version the cache last solved (-1: another weight array).
         self._buffer = self._buffer_base = self._buffer_edges = None
@@ -1568,8 +1569,10 @@ def _blocks(search: _Search) -> np.ndarray:
         coo_matrix((np.ones(int(inner.sum()), dtype=np.int8), (g.u[inner], g.v[inner])), (n, n)),
         directed=False,
     )
-    # ``u`` is the end that is no boundary node, but for edges between two
-    # boundary ends (none: the boundary is one node, and loops stay at X).
+    # Each edge's component by its end that is no boundary node. (An opening
+    # edge whose long edges both end at the boundary is a loop there: it links
+    # its region to the boundary's own component, which may merge such regions
+    # into one block. Safe, only fewer splits.)
     edge_comp = comp[np.where(g.u == g.boundary_node, g.v, g.u)]
     own = np.flatnonzero(search.reg >= 0)
     nine = search.nine
@@ -1593,9 +1596,9 @@ def _blocks(search: _Search) -> np.ndarray:
 
 def _gapped_blocks(search: _Search, out: _Relaxed) -> np.ndarray:
     """The blocks (:func:`_blocks`) where ``out`` breaks a rule or keeps slack,
-    the one with the largest component first: its search then starts from the
-    root's solve of that component, and fixing it costs one solve more, where
-    searching it last would match it again when it starts and when it ends."""
+    the one with the largest component first (its first exact relaxation then
+    re-matches whatever local steps left stale in it, before the smaller
+    blocks' searches, which leave it alone)."""
     label = _blocks(search)
     gapped = np.unique(label[out.touched | (out.slack > 1e-9)])
     return gapped[np.argsort(-search._block_size[gapped], kind="stable")]
@@ -1901,9 +1904,10 @@ def _branch_and_bound(
         """Best-first search from ``state0``: the incumbent ends in ``best``.
 
         Returns the smallest bound of the nodes left open (``best_value`` when
-        none) and, when ``may_split`` and the first node's violations lie in
-        several independent blocks of regions, that node ``(state, mu, out,
-        bound)`` instead of its children (see :func:`_blocks`).
+        none) and None; or, when ``may_split`` and the first node's violations
+        lie in several independent blocks of regions (see :func:`_blocks`),
+        ``best_value`` and that node ``(state, mu, out, bound)`` instead of its
+        children.
         """
         nonlocal counter, nodes, limited, root_bound
         # Among equal bounds the newest node first: a depth-first tie-break.
@@ -1996,9 +2000,16 @@ def _branch_and_bound(
                 first = False
                 continue
             wide = split_blocks is True or (
-                split_blocks == "auto" and best_value - bound >= _SPLIT_GAP_UNITS / unit - 1e-9
+                split_blocks == "auto"
+                and np.isfinite(unit)
+                and best_value - bound >= _SPLIT_GAP_UNITS / unit - 1e-9
             )
-            if first and may_split and wide and len(_gapped_blocks(search, out)) > 1:
+            # (Only with the kept per-component solvers: the other blocks' T-joins
+            # must stay the same within a block's search, which a fresh matching
+            # of the whole graph per relaxation does not promise when ties break
+            # another way.)
+            kept = search.session is not None and search.use_session
+            if first and may_split and wide and kept and len(_gapped_blocks(search, out)) > 1:
                 return best_value, (state, mu, out, bound)
             first = False
             if out.touched.any():
@@ -2032,10 +2043,10 @@ def _branch_and_bound(
     if split is not None:
         # The root's violations lie in independent blocks of regions (no strip
         # graph component holds regions of two), so the optimum is each block's
-        # optimum: each is searched on its own, the others held still (their
-        # multipliers as the root left them, the finished ones fixed at their
-        # optimum). A joint search branches on one block under every branch of
-        # another, solving the same sub-searches again and again.
+        # optimum: each is searched on its own, the others held still at the
+        # root's state and multipliers. A joint search branches on one block
+        # under every branch of another, solving the same sub-searches again
+        # and again.
         state0, mu0, out0, bound0 = split
         label = _blocks(search)
         gapped = _gapped_blocks(search, out0)
@@ -2044,12 +2055,15 @@ def _branch_and_bound(
         # The other blocks obey the rules without slack: this refinement is their optimum.
         settled = free & ~np.isin(label, gapped)
         fixed[settled] = np.where(out0.opened[settled], OPEN, FROZEN)
-        joint = best, best_value  # the dives' incumbent, kept if a block search stops short
+        # The root search's incumbent (its dives' and relaxations'), kept if a
+        # block's search stops short or its optimum is put together worse.
+        joint = best, best_value
         gap = 0.0
         for b in gapped.tolist():
             mask = label == b
             search.block = mask
             best, best_value = None, np.inf
+            before = nodes
             try:
                 # Every search starts from the root's state, so that the other
                 # blocks' components keep their matching (fixing a finished block
@@ -2059,23 +2073,27 @@ def _branch_and_bound(
                 block_bound, _ = explore(state0, mu0, _BLOCK_ITERATIONS, False)
             finally:
                 search.block = None
-            blocks_searched += 1
+            blocks_searched += nodes > before
             if best is None:
+                if not limited:  # pragma: no cover - the joint incumbent has a refinement
+                    raise SolverError("internal error: a block's search found no refinement")
                 break
             take = mask & free
             fixed[take] = np.where(best[1][take], OPEN, FROZEN)
             gap += best_value - min(block_bound, best_value)
         else:
             final_state = _propagate(problem, fixed)
-            final = None if final_state is None else _relaxation(search, final_state)
+            try:
+                final = None if final_state is None else _relaxation(search, final_state)
+            except _Unmatchable:  # pragma: no cover - invariant
+                final = None
             if final is None or final.touched.any():  # pragma: no cover - invariant
                 raise SolverError("internal error: the blocks' optima do not fit together")
-            best_value, best = final.value, (final.split, final.opened, final.x)
-            bound = best_value - gap
-            joint = None
-        if joint is not None:  # a block search found nothing within the limits
-            best, best_value = joint
-            bound = bound0
+            if final.value < joint[1] - 1e-9 or not limited:
+                joint = (final.split, final.opened, final.x), final.value
+            bound0 = max(bound0, final.value - gap)
+        best, best_value = joint
+        bound = bound0
     if best is None:
         if limited:
             raise SolverError(

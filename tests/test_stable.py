@@ -150,7 +150,7 @@ def test_independent_blocks_are_searched_apart_and_agree_with_the_milp_and_the_j
             if search.block.any() and (~search.block).any():
                 outside = np.repeat(~search.block, stable._PAIRS)
                 excess = out.value - out.slack.sum() - out.bound
-                seen.append((id(search.block), mu[outside].copy(), excess))
+                seen.append((search.block.tobytes(), mu[outside].copy(), excess))
         return out
 
     monkeypatch.setattr(stable, "_relaxation", checked)
@@ -181,40 +181,45 @@ def test_independent_blocks_are_searched_apart_and_agree_with_the_milp_and_the_j
     )
 
 
-@pytest.mark.parametrize("seed", range(12))
-def test_block_search_equals_the_joint_search_on_varied_fronts(seed):
+def test_block_search_equals_the_joint_search_on_varied_fronts():
     """Other radii, penalties and offsets between the two grids' fronts (both
     searches are exact, and the joint one is checked against the MIP above)."""
-    rng = np.random.default_rng(seed)
-    _, _, problem = _two_fronts(
-        int(rng.integers(8, 12)),
-        float(rng.uniform(0.22, 0.36)),
-        float(rng.choice([0.5, 1.0, 2.0])),
-        shift=tuple(rng.uniform(-0.08, 0.08, size=2)),
-    )
-    fast = solve_stable_tjoin(problem, split_blocks=True)
-    joint = solve_stable_tjoin(problem, split_blocks=False)
-    assert fast.optimal and joint.optimal
-    assert fast.objective == pytest.approx(joint.objective, abs=1e-6)
-    assert evaluate_stable(problem, fast.split, fast.opened, fast.grid_x)[0] == pytest.approx(
-        fast.objective
-    )
+    splits = 0
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        _, _, problem = _two_fronts(
+            int(rng.integers(8, 12)),
+            float(rng.uniform(0.22, 0.36)),
+            float(rng.choice([0.5, 1.0, 2.0])),
+            shift=tuple(rng.uniform(-0.08, 0.08, size=2)),
+        )
+        fast = solve_stable_tjoin(problem, split_blocks=True)
+        joint = solve_stable_tjoin(problem, split_blocks=False)
+        splits += fast.info["blocks"] >= 2
+        assert fast.optimal and joint.optimal
+        assert fast.objective == pytest.approx(joint.objective, abs=1e-6)
+        assert evaluate_stable(problem, fast.split, fast.opened, fast.grid_x)[0] == pytest.approx(
+            fast.objective
+        )
+    assert splits >= 4  # (6 of the 12 split their search)
 
 
 def test_a_block_search_stopped_short_returns_a_refinement_and_a_valid_bound():
     _, _, problem = _two_fronts(10, 0.3, 1.5)
     best = solve_stable_tjoin(problem, split_blocks=True).objective
-    seen = set()
+    stopped = Counter()
     for limit in range(2, 12):
         sol = solve_stable_tjoin(problem, node_limit=limit, split_blocks=True)
-        seen.add(sol.info["blocks"])
         assert sol.bound <= best + 1e-9 <= sol.objective + 2e-9
         assert evaluate_stable(problem, sol.split, sol.opened, sol.grid_x)[0] == pytest.approx(
             sol.objective
         )
         if not sol.optimal:
             assert sol.bound < sol.objective
-    assert max(seen) >= 1  # some limit stopped inside the blocks' searches
+            # Stopped in the first block's search (the root's incumbent stands), or
+            # in the second's (the blocks' incumbents are put together).
+            stopped[sol.info["blocks"]] += 1
+    assert stopped[1] and stopped[2]
 
 
 def test_split_blocks_auto_splits_only_a_wide_root_gap_and_is_checked():
@@ -227,6 +232,19 @@ def test_split_blocks_auto_splits_only_a_wide_root_gap_and_is_checked():
     assert auto.objective == pytest.approx(split.objective)
     with pytest.raises(InvalidProblemError, match="split_blocks must be 'auto', True or False"):
         solve_stable_tjoin(problem, split_blocks="yes")
+
+
+def test_split_blocks_auto_splits_a_wide_gap_and_needs_the_kept_solvers(monkeypatch):
+    import fem_adapt.stable as stable
+
+    _, _, problem = _two_fronts(10, 0.3, 1.5)
+    monkeypatch.setattr(stable, "_SPLIT_GAP_UNITS", 1)
+    assert solve_stable_tjoin(problem).info["blocks"] >= 2
+    # PyMatching matches each relaxation afresh, where ties outside a block may
+    # break another way from one solve to the next: no split then.
+    fresh = solve_stable_tjoin(problem, backend="pymatching", split_blocks=True)
+    assert fresh.info["blocks"] == 0
+    assert fresh.optimal
 
 
 def _circle_front_problem(n: int, c: float, rounds: int, last=None):
