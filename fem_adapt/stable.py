@@ -1653,7 +1653,7 @@ def solve_stable_tjoin(
     backend: str = "auto",
     node_limit: int = 2000,
     time_limit: float = 60.0,
-    root_iterations: int = 40,
+    root_iterations: int = 30,
     node_iterations: int = 1,
     slack_iterations: int = 3,
     max_branch: int = 16,
@@ -1698,7 +1698,11 @@ def solve_stable_tjoin(
     node_limit, time_limit : int, float
         Stop the search there and return the incumbent with its bound.
     root_iterations, node_iterations : int
-        Lagrangian steps at the root and at every other node.
+        Lagrangian steps at the root (at most) and at every other node. The
+        root's 30 (40 before block searches took over from it on wide gaps):
+        the 7.9e5-quad adaptive rounds 12.5 -> 11.0 s and 8.4 -> 7.7 s (same
+        nodes), the 1.2e4-quad circle front 53 -> 51 nodes; 24 took that front
+        to 199 nodes.
     slack_iterations : int
         Further steps at a node whose refinement obeys the rules but whose bound
         the multipliers' slack keeps under the incumbent (0: none), before it is
