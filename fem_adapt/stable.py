@@ -1452,6 +1452,7 @@ def _lagrange(
     rounded=float,
     patience: int | None = None,
     close: float = 0.0,
+    gap_hint: float | None = None,
 ) -> tuple[float, np.ndarray, _Relaxed]:
     """Best Lagrangian bound of a node by projected subgradient steps (Polyak).
 
@@ -1468,6 +1469,10 @@ def _lagrange(
     ``_NEAR_RADIUS`` of what changed since their last exact solve; their
     bounds steer the steps, and the best multipliers are solved again exactly
     before their bound stops the steps or is returned.
+    ``gap_hint`` stands in for the gap to the incumbent in the step length while
+    there is none (a block's search starts without one; 5% of the whole
+    mesh's value there sent the multipliers far off: one local solve of the
+    largest component took 0.34 s and its bound fell by 5%).
     Returns the best bound (of an exact solve), its multipliers (on the
     ``_MU_GRID``) and its relaxation.
     """
@@ -1528,7 +1533,10 @@ def _lagrange(
         norm = float(s @ s)
         if norm == 0:
             break
-        gap = upper - out.bound if np.isfinite(upper) else 0.05 * abs(out.bound) + 1.0
+        if np.isfinite(upper):
+            gap = upper - out.bound
+        else:  # no incumbent yet: the caller's estimate, or a guess
+            gap = gap_hint if gap_hint is not None else 0.05 * abs(out.bound) + 1.0
         # The steps accumulate in continuous multipliers; the relaxation takes them
         # rounded to the grid (any multipliers give a valid bound), so that steps
         # shorter than the grid still add up instead of rounding to nothing.
@@ -1903,6 +1911,7 @@ def _branch_and_bound(
 
     counter = 0
     root_bound = -np.inf
+    gap_hint = None  # a block's search: the root's gap, for steps without an incumbent
 
     def explore(state0: np.ndarray, mu0: np.ndarray, first_iterations: int, may_split: bool):
         """Best-first search from ``state0``: the incumbent ends in ``best``.
@@ -1945,6 +1954,7 @@ def _branch_and_bound(
                     else None,
                     rounded=rounded,
                     close=close,
+                    gap_hint=gap_hint,
                 )
                 nodes += 1
                 if (
@@ -1966,6 +1976,7 @@ def _branch_and_bound(
                         first=out,
                         rounded=rounded,
                         close=close,
+                        gap_hint=gap_hint,
                     )
                     if more[0] > bound:
                         bound, mu, out = more
@@ -2063,6 +2074,8 @@ def _branch_and_bound(
         # block's search stops short or its optimum is put together worse.
         joint = best, best_value
         gap = 0.0
+        if np.isfinite(best_value):
+            gap_hint = max(best_value - bound0, 1.0)
         for b in gapped.tolist():
             mask = label == b
             search.block = mask
