@@ -1913,15 +1913,18 @@ def _branch_and_bound(
     root_bound = -np.inf
     gap_hint = None  # a block's search: the root's gap, for steps without an incumbent
 
-    def explore(state0: np.ndarray, mu0: np.ndarray, first_iterations: int, may_split: bool):
+    def explore(state0: np.ndarray, mu0: np.ndarray):
         """Best-first search from ``state0``: the incumbent ends in ``best``.
 
+        The whole problem's search (``search.block`` None) or one block's.
         Returns the smallest bound of the nodes left open (``best_value`` when
-        none) and None; or, when ``may_split`` and the first node's violations
-        lie in several independent blocks of regions (see :func:`_blocks`),
-        ``best_value`` and that node ``(state, mu, out, bound)`` instead of its
-        children.
+        none) and None; or, for the whole problem's search when its first
+        node's violations lie in several independent blocks of regions (see
+        :func:`_blocks`), ``best_value`` and that node ``(state, mu, out,
+        bound, gapped blocks)`` instead of its children.
         """
+        whole = search.block is None
+        first_iterations = root_iterations if whole else _BLOCK_ITERATIONS
         nonlocal counter, nodes, limited, root_bound
         # Among equal bounds the newest node first: a depth-first tie-break.
         heap: list[tuple[float, int, np.ndarray, np.ndarray]] = [(-np.inf, 0, state0, mu0)]
@@ -1950,7 +1953,7 @@ def _branch_and_bound(
                     first_iterations if first else node_iterations,
                     on_feasible,
                     first=root_out
-                    if first and search.block is None and np.array_equal(state, root_state)
+                    if first and whole and np.array_equal(state, root_state)
                     else None,
                     rounded=rounded,
                     close=close,
@@ -1981,14 +1984,14 @@ def _branch_and_bound(
                     if more[0] > bound:
                         bound, mu, out = more
             except _Unmatchable:
-                if first and search.block is None:
+                if first and whole:
                     raise InfeasibleRefinementError(
                         "no stable refinement satisfies the constraints",
                         edges=np.flatnonzero(problem.base.mandatory | problem.base.forbidden),
                     ) from None
                 continue
             bound = rounded(bound)
-            if first and search.block is None:
+            if first and whole:
                 root_bound = bound
             # A node that keeps its parent's bound is where the optimum most likely
             # sits; one that is pruned anyway cannot improve the incumbent.
@@ -2024,8 +2027,10 @@ def _branch_and_bound(
             # of the whole graph per relaxation does not promise when ties break
             # another way.)
             kept = search.session is not None and search.use_session
-            if first and may_split and wide and kept and len(_gapped_blocks(search, out)) > 1:
-                return best_value, (state, mu, out, bound)
+            if first and whole and wide and kept:
+                gapped = _gapped_blocks(search, out)
+                if gapped.size > 1:
+                    return best_value, (state, mu, out, bound, gapped)
             first = False
             if out.touched.any():
                 score = np.bincount(
@@ -2053,18 +2058,17 @@ def _branch_and_bound(
         open_bounds = [lb for lb, _, _, _ in heap if lb < best_value]
         return min([best_value, *open_bounds]), None
 
-    bound, split = explore(problem.state.copy(), zero, root_iterations, True)
+    bound, forked = explore(problem.state.copy(), zero)
     blocks_searched = 0
-    if split is not None:
+    if forked is not None:
         # The root's violations lie in independent blocks of regions (no strip
         # graph component holds regions of two), so the optimum is each block's
         # optimum: each is searched on its own, the others held still at the
         # root's state and multipliers. A joint search branches on one block
         # under every branch of another, solving the same sub-searches again
         # and again.
-        state0, mu0, out0, bound0 = split
+        state0, mu0, out0, bound0, gapped = forked
         label = _blocks(search)
-        gapped = _gapped_blocks(search, out0)
         free = state0 == FREE
         fixed = state0.copy()  # each block's optimum, put together at the end
         # The other blocks obey the rules without slack: this refinement is their optimum.
@@ -2087,7 +2091,7 @@ def _branch_and_bound(
                 # would match it again at the next start). Its first relaxation
                 # is exact: every other component, stale after local steps or
                 # not, is then matched exactly and stays so, and values compare.
-                block_bound, _ = explore(state0, mu0, _BLOCK_ITERATIONS, False)
+                block_bound, _ = explore(state0, mu0)
             finally:
                 search.block = None
             blocks_searched += nodes > before
