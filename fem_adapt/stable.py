@@ -60,6 +60,7 @@ from .formulation import (
     indicators,
     snap_noise,
 )
+from .matchworker import cpu_count, flush_shared_worker, shared_worker
 from .milp import RowBuilder
 from .solution import relative_gap, solution_summary
 from .stripgraph import TURN, StripGraph, flip_parity
@@ -1013,6 +1014,9 @@ _NEAR_RADIUS = 32.0
 _BLOCK_ITERATIONS = 2
 # split_blocks="auto": the root's gap (in cost units) from which blocks are split.
 _SPLIT_GAP_UNITS = 16
+# parallel="auto": search graphs from this many nodes share their matchings out
+# with a worker process (which takes half a second to start).
+_PARALLEL_NODES = 200_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -1106,7 +1110,13 @@ class _Search:
     the pair.
     """
 
-    def __init__(self, problem: StableProblem, root_state: np.ndarray, backend: str):
+    def __init__(
+        self,
+        problem: StableProblem,
+        root_state: np.ndarray,
+        backend: str,
+        parallel: bool | str = False,
+    ):
         g, reg, _ = _stable_graph(problem, root_state)
         self.problem, self.root_state, self.backend = problem, root_state, backend
         r = problem.n_regions
@@ -1209,6 +1219,13 @@ class _Search:
             backend == "auto" and exact and scale <= _SESSION_SCALE
         )
         self.scale = scale
+        self.worker = None  # a second process for the cache's matchings
+        if self.use_session and (
+            parallel is True
+            or (parallel == "auto" and g.n_nodes >= _PARALLEL_NODES and cpu_count() >= 2)
+        ):
+            self.worker = shared_worker()
+            self.worker.warm()
         self.seed = None  # the first solve, from which the cache starts
         # While a block of regions is searched on its own (_blocks): its mask.
         self.block: np.ndarray | None = None
@@ -1352,6 +1369,7 @@ class _Search:
                 self.session = TJoinCache(
                     dataclasses.replace(self.link_graph, weight=self.g.weight[: self.n_links]),
                     self.scale,
+                    worker=self.worker,
                 )
                 if self.seed is not None:
                     self.session.seed(*self.seed)
@@ -1668,6 +1686,7 @@ def solve_stable_tjoin(
     skip_frozen_dive: bool = True,
     repair_every: int = 20,
     split_blocks: bool | str = "auto",
+    parallel: bool | str = "auto",
 ) -> StableSolution:
     """Exact stable solver: Lagrangian T-join bounds, branching on regions.
 
@@ -1740,6 +1759,14 @@ def solve_stable_tjoin(
         ``_SPLIT_GAP_UNITS`` cost units (the 7.9e5-quad rounds: 21 and 23; rounds
         that a joint search closes in 6 to 9 nodes: 2 to 14, where splitting took
         20% longer). ``info["blocks"]`` counts the blocks searched.
+    parallel : {"auto", True, False}
+        Match the strip graph's large components in two processes at once: a
+        worker process (:mod:`fem_adapt.matchworker`, one per process, kept
+        for later searches) takes half of them, largest first. Same
+        refinement, bound and nodes as without it. ``"auto"``: with at least
+        two cores, on search graphs of ``_PARALLEL_NODES`` nodes or more, and
+        only with fusion-blossom's kept solvers. ``info["remote"]`` counts the
+        components matched in the worker.
 
     Returns
     -------
@@ -1766,10 +1793,11 @@ def solve_stable_tjoin(
         raise InvalidProblemError(
             f"skip_frozen_dive must be True or False, got {skip_frozen_dive!r}"
         )
-    if not (isinstance(split_blocks, (bool, np.bool_)) or split_blocks == "auto"):
-        raise InvalidProblemError(
-            f"split_blocks must be 'auto', True or False, got {split_blocks!r}"
-        )
+    for name, value in (("split_blocks", split_blocks), ("parallel", parallel)):
+        if not (
+            isinstance(value, (bool, np.bool_)) or (isinstance(value, str) and value == "auto")
+        ):
+            raise InvalidProblemError(f"{name} must be 'auto', True or False, got {value!r}")
     options = {
         "node_limit": node_limit,
         "root_iterations": root_iterations,
@@ -1779,12 +1807,16 @@ def solve_stable_tjoin(
         "skip_frozen_dive": skip_frozen_dive,
         "repair_every": repair_every,
         "split_blocks": split_blocks if split_blocks == "auto" else bool(split_blocks),
+        "parallel": parallel if parallel == "auto" else bool(parallel),
     }
-    if backend == "auto" and not _cost_unit(problem)[1]:
-        bracketed = _solve_bracketed(problem, time_limit, options)
-        if bracketed is not None:
-            return bracketed
-    return _branch_and_bound(problem, backend=backend, time_limit=time_limit, **options)
+    try:
+        if backend == "auto" and not _cost_unit(problem)[1]:
+            bracketed = _solve_bracketed(problem, time_limit, options)
+            if bracketed is not None:
+                return bracketed
+        return _branch_and_bound(problem, backend=backend, time_limit=time_limit, **options)
+    finally:
+        flush_shared_worker()  # the searches' sessions are gone: free the worker's
 
 
 def _with_costs(problem: StableProblem, costs: np.ndarray) -> StableProblem:
@@ -1860,6 +1892,7 @@ def _branch_and_bound(
     skip_frozen_dive: bool,
     repair_every: int,
     split_blocks: bool | str,
+    parallel: bool | str = False,
 ) -> StableSolution:
     import heapq
 
@@ -1894,7 +1927,7 @@ def _branch_and_bound(
     root_out = None  # the root's relaxation at zero multipliers, shared with the search
     search = None
     if root_state is not None:
-        search = _Search(problem, root_state, backend)
+        search = _Search(problem, root_state, backend, parallel)
         try:
             root_out = _relaxation(search, root_state, zero)
             nodes += 1
@@ -2138,8 +2171,21 @@ def _branch_and_bound(
         optimal=not limited,
         bound=bound,
         nodes=nodes,
-        info={"regions": r, "root_bound": float(root_bound), "blocks": blocks_searched},
+        info={
+            "regions": r,
+            "root_bound": float(root_bound),
+            "blocks": blocks_searched,
+            "remote": _remote_components(search),
+        },
     )
+
+
+def _remote_components(search: _Search | None) -> int:
+    """Components whose matchings the search's worker process did."""
+    cache = None if search is None else search.session
+    if cache is None:
+        return 0
+    return sum(1 for _, _, session in cache.sessions.values() if session.remote)
 
 
 def solve_stable(

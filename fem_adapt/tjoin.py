@@ -75,6 +75,11 @@ _DENSE_CALLER = 0.05
 _LONG_STRIPS = 0.2
 #: TJoinCache: components with at least this many nodes get a solver of their own.
 _LARGE_COMPONENT = 2000
+#: TJoinCache with a worker: components this large may be matched there (a
+#: request costs about a millisecond of pickling and pipes).
+_REMOTE_COMPONENT = 20000
+#: The worker's nodes against this process's, which also runs the search.
+_REMOTE_SHARE = 1.0
 
 # ``reduce="auto"`` contracts the graph when this share of its nodes has degree <= 2.
 _REDUCE_FRACTION = 0.5
@@ -838,6 +843,14 @@ class TJoinSession:
             self._solver = None
             raise _FusionPanic(str(exc)) from None
 
+    #: Solved in this process (a :class:`~fem_adapt.matchworker.RemoteSession` is not).
+    remote = False
+
+    def start(self, weight: np.ndarray, odd: np.ndarray):
+        """The function that solves (as :meth:`RemoteSession.start
+        <fem_adapt.matchworker.RemoteSession.start>`, which solves meanwhile)."""
+        return lambda: self.solve(weight, odd)
+
     def solve(self, weight: np.ndarray, odd: np.ndarray) -> np.ndarray:
         """Edges of a minimum T-join for ``weight`` (one per edge of ``g``) and T = ``odd``.
 
@@ -946,11 +959,28 @@ class TJoinCache:
     large : int, optional
         Components with at least this many nodes (default ``_LARGE_COMPONENT``)
         get a session of their own.
+    worker : MatchingWorker, optional
+        A second process (:mod:`fem_adapt.matchworker`): components of at least
+        ``remote`` nodes are shared out between it and this process, largest
+        first, each to the one with fewer nodes so far, and a solve matches the
+        worker's while this process matches its own.
+    remote : int, optional
+        Default ``_REMOTE_COMPONENT``.
     """
 
-    def __init__(self, g: StripGraph, scale: int, large: int | None = None):
+    def __init__(
+        self,
+        g: StripGraph,
+        scale: int,
+        large: int | None = None,
+        worker=None,
+        remote: int | None = None,
+    ):
         self.g, self.q = g, int(scale)
         self.large = _LARGE_COMPONENT if large is None else large
+        self.worker = worker
+        self.remote = _REMOTE_COMPONENT if remote is None else remote
+        self._load = [0, 0]  # nodes of the sessions kept here, and in the worker
         inner = g.v != g.boundary_node
         n = g.n_nodes
         _, self.comp = connected_components(
@@ -1000,9 +1030,15 @@ class TJoinCache:
         self._proved = (self.weight.copy(), self.odd.copy(), self.used.copy())
 
     def _part(
-        self, changed: np.ndarray, weight: np.ndarray, odd: np.ndarray, localize: bool = True
+        self,
+        changed: np.ndarray,
+        weight: np.ndarray,
+        odd: np.ndarray,
+        localize: bool = True,
+        remote: bool = False,
     ) -> tuple:
-        """The components ``changed`` (mask) as a session of their own."""
+        """The components ``changed`` (mask) as a session of their own (in the
+        worker with ``remote``)."""
         g = self.g
         ids = np.flatnonzero(changed)
         ids = ids[ids != self.comp[g.boundary_node]]
@@ -1023,7 +1059,31 @@ class TJoinCache:
             node_face=g.node_face[nodes],
         )
         self.builds += 1
+        if remote:
+            from .matchworker import RemoteSession
+
+            # The worker gets the edges' own faces, not the whole graph's array.
+            sub = dataclasses.replace(
+                sub, face=g.face[edges] if g.face.size == g.u.size else g.face
+            )
+            return edges, nodes, RemoteSession(self.worker, sub, self.q, localize=localize)
         return edges, nodes, TJoinSession(sub, self.q, localize=localize)
+
+    def _place(self, ids: np.ndarray) -> dict[int, bool]:
+        """Whether each new large component ``ids`` goes to the worker: largest
+        first, to whichever side has fewer nodes so far."""
+        place = {}
+        for c in ids[np.argsort(-self.size[ids], kind="stable")].tolist():
+            size = int(self.size[c])
+            remote = (
+                self.worker is not None
+                and not self.worker.broken
+                and size >= self.remote
+                and self._load[1] <= _REMOTE_SHARE * self._load[0]
+            )
+            self._load[int(remote)] += size
+            place[c] = remote
+        return place
 
     def _small_sessions(self, members: np.ndarray, weight: np.ndarray, odd: np.ndarray):
         """Sessions over the small components ``members`` (a component mask).
@@ -1062,8 +1122,9 @@ class TJoinCache:
         used = session.solve(w, odd[nodes] & n_in)
         return (edges[e_in], nodes[n_in], None), used[e_in]
 
-    def _near(self, c: int, weight: np.ndarray, odd: np.ndarray, radius: float) -> np.ndarray:
-        """A T-join of component ``c`` that re-solves only around what changed.
+    def _near(self, c: int, weight: np.ndarray, odd: np.ndarray, radius: float):
+        """A T-join of component ``c`` that re-solves only around what changed:
+        the function that returns it (its session's :meth:`~TJoinSession.start`).
 
         The component's last exactly solved T-join J is kept outside the nodes
         within ``radius`` (unit edge lengths) of a weight or parity that changed
@@ -1083,7 +1144,8 @@ class TJoinCache:
         seeds = np.unique(np.concatenate([sub.u[moved], sub.v[moved], np.flatnonzero(t != prev_t)]))
         seeds = seeds[seeds != b]
         if seeds.size == 0:
-            return prev_used.copy()
+            return prev_used.copy
+
         # An edge that became dearer by d may send the T-join around it on a detour
         # of up to d edges: the ball grows with the largest change.
         delta = np.abs(w[moved] - prev_w[moved])
@@ -1099,7 +1161,8 @@ class TJoinCache:
         kept = prev_used & ~(inside[sub.u] & inside[sub.v])
         target = flip_parity(t, sub.u[kept], sub.v[kept])  # t: a copy (fancy index)
         target[b] = False
-        return session.solve(w, target) ^ kept
+        finish = session.start(w, target)
+        return lambda: finish() ^ kept
 
     def solve(
         self,
@@ -1161,7 +1224,11 @@ class TJoinCache:
         # New sessions join self.sessions once their solve succeeds, so that every
         # kept one has an exact solve for _near to start from.
         built = {}
-        for c in ids[self.size[ids] >= self.large].tolist():
+        large = ids[self.size[ids] >= self.large]
+        place = self._place(
+            np.array([c for c in large.tolist() if c not in self.sessions], dtype=np.int64)
+        )
+        for c in large.tolist():
             if c in self.sessions:
                 if near is not None:
                     nearby.append(c)
@@ -1172,10 +1239,10 @@ class TJoinCache:
             one[c] = True
             # The whole component: a ball around its T escaped on L-shape rounds
             # (and was built again twice as wide) more often than not.
-            built[c] = self._part(one, weight, odd, localize=False)
+            built[c] = self._part(one, weight, odd, localize=False, remote=place[c])
             parts.append(built[c])
         small = changed & (self.size < self.large)
-        small_kept = []
+        small_jobs = []
         if small.any():
             if self._small is None:
                 self._small = self._small_sessions(live & (self.size < self.large), weight, odd)
@@ -1184,7 +1251,7 @@ class TJoinCache:
                 inside = small & kept[3]
                 outside &= ~kept[3]
                 if inside.any():
-                    small_kept.append(self._small_solve(kept, inside, weight, odd))
+                    small_jobs.append((kept, inside))
             if outside.any():
                 parts.append(self._part(outside, weight, odd))
         log.debug(
@@ -1195,11 +1262,26 @@ class TJoinCache:
             self.builds,
         )
         # All parts first: a part that cannot be matched leaves the cache as it was.
-        joins = [session.solve(weight[edges], odd[nodes]) for edges, nodes, session in parts]
-        for part, used in small_kept:
+        # The worker's are sent first and collected last, so that both
+        # processes match at once.
+        jobs = [
+            (session.remote, lambda e=edges, n=nodes, s=session: s.start(weight[e], odd[n]))
+            for edges, nodes, session in parts
+        ]
+        jobs += [
+            (self.sessions[c][2].remote, lambda c=c: self._near(c, weight, odd, near))
+            for c in nearby
+        ]
+        jobs += [
+            (False, lambda k=kept, i=inside: self._small_solve(k, i, weight, odd))
+            for kept, inside in small_jobs
+        ]
+        results = _run_jobs(jobs)
+        joins = results[: len(parts)]
+        near_joins = results[len(parts) : len(parts) + len(nearby)]
+        for part, used in results[len(parts) + len(nearby) :]:
             parts.append(part)
             joins.append(used)
-        near_joins = [self._near(c, weight, odd, near) for c in nearby]
         pw, pt, pu = self._proved
         for (edges, nodes, _), used in zip(parts, joins, strict=True):
             self.used[edges] = used
@@ -1224,6 +1306,44 @@ class TJoinCache:
         self._odd_live, self._n_negative = odd_live, n_negative
         self.solves += 1
         return self.used.copy()
+
+
+def _run_jobs(jobs: list) -> list:
+    """Run ``(remote, start)`` jobs, where ``start()`` returns the function that
+    gives the job's result (or, for a local job, the result itself).
+
+    The remote ones start first and are collected last, in the order they were
+    sent (they match in the worker meanwhile). The first error is raised once
+    every remote reply is in, so that the worker's stream stays in step; the
+    local jobs after an error are skipped.
+    """
+    remote = [i for i, job in enumerate(jobs) if job[0]]
+    local = [i for i, job in enumerate(jobs) if not job[0]]
+    results: list = [None] * len(jobs)
+    error: Exception | None = None
+    started = {}
+    for i in remote:
+        try:
+            started[i] = jobs[i][1]()
+        except Exception as exc:  # noqa: BLE001 - raised below
+            error = error or exc
+    for i in local:
+        if error is not None:
+            break
+        try:
+            out = jobs[i][1]()
+            results[i] = out() if callable(out) else out
+        except Exception as exc:  # noqa: BLE001 - raised below
+            error = error or exc
+    for i in remote:
+        if i in started:
+            try:
+                results[i] = started[i]()
+            except Exception as exc:  # noqa: BLE001 - raised below
+                error = error or exc
+    if error is not None:
+        raise error
+    return results
 
 
 class _Unmatchable(Exception):

@@ -1,0 +1,164 @@
+"""The matching worker process: the same T-joins as matching in this process."""
+
+from __future__ import annotations
+
+import signal
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_stable import _circle_front_problem, _two_fronts
+from test_tjoin_session import _brute_force, _strip_graph, graphs
+
+import fem_adapt.tjoin as tjoin
+from fem_adapt.errors import InvalidProblemError
+from fem_adapt.matchworker import MatchingWorker, RemoteSession, shared_worker
+from fem_adapt.stable import evaluate_stable, solve_stable_tjoin
+from fem_adapt.stripgraph import StripGraph
+from fem_adapt.tjoin import TJoinCache, TJoinSession, _Unmatchable
+
+
+def _solve_or_error(solver, weight, odd, near=None):
+    try:
+        return solver.solve(weight, odd, near=near)
+    except _Unmatchable:
+        return "unmatchable"
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
+@given(graphs(), st.sampled_from([1.0, 1e9]), st.sampled_from([None, 1.0]))
+def test_cache_with_a_worker_equals_the_cache_without(graph, share, near):
+    """Every component (share 1e9) or every other one in the worker: the same
+    T-join at every solve, exact or near, and the same unmatchable ones."""
+    n_nodes, u, v, steps = graph
+    g = _strip_graph(graph)
+    here = TJoinCache(g, 4, large=1)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tjoin, "_REMOTE_SHARE", share)
+        there = TJoinCache(g, 4, large=1, worker=shared_worker(), remote=1)
+        for weight, odd in steps + steps[::-1]:
+            for step in (near, None):
+                a = _solve_or_error(here, weight, odd, step)
+                b = _solve_or_error(there, weight, odd, step)
+                if isinstance(a, str) or isinstance(b, str):
+                    assert a == b
+                    continue
+                assert np.array_equal(a, b)
+                if step is None:
+                    best = _brute_force(u, v, weight, odd, n_nodes)
+                    assert float(weight[b].sum()) == pytest.approx(best)
+    assert not shared_worker().broken
+
+
+def _two_component_graph(rng, n=40):
+    """Two paths of ``n`` nodes each with boundary edges at both ends."""
+    u, v = [], []
+    b = 2 * n
+    for start in (0, n):
+        nodes = np.arange(start, start + n)
+        u += nodes[:-1].tolist() + [nodes[0], nodes[-1]]
+        v += nodes[1:].tolist() + [b, b]
+    u, v = np.array(u), np.array(v)
+    odd = np.zeros(b + 1, dtype=bool)
+    odd[rng.choice(b, 10, replace=False)] = True
+    weight = rng.integers(1, 5, u.size).astype(float)
+    g = StripGraph(b + 1, u, v, weight, np.arange(u.size), np.zeros(u.size, np.int64), odd)
+    return g
+
+
+@pytest.mark.parametrize("sigpipe", ["ignored", "default"])
+def test_a_lost_worker_gives_way_to_this_process(sigpipe):
+    """Also with SIGPIPE at its default (gmsh.initialize sets it so), where an
+    unguarded write into the dead worker's pipe would end this process."""
+    if sigpipe == "default":
+        previous = signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    try:
+        _lose_the_worker()
+    finally:
+        if sigpipe == "default":
+            signal.signal(signal.SIGPIPE, previous)
+
+
+def _lose_the_worker():
+    rng = np.random.default_rng(1)
+    g = _two_component_graph(rng)
+    worker = MatchingWorker()
+    here = TJoinCache(g, 1, large=2)
+    there = TJoinCache(g, 1, large=2, worker=worker, remote=2)
+    weights = [g.weight, g.weight[::-1].copy(), np.roll(g.weight, 3)]
+    assert np.array_equal(here.solve(weights[0], g.odd), there.solve(weights[0], g.odd))
+    assert any(s.remote for _, _, s in there.sessions.values())
+    worker._proc.kill()
+    worker._proc.wait()
+    for w in weights[1:]:
+        assert np.array_equal(here.solve(w, g.odd), there.solve(w, g.odd))
+    assert worker.broken
+    lost = [s for _, _, s in there.sessions.values() if s.remote]
+    assert all(s.fallbacks == 1 for s in lost)
+
+
+def test_replies_nobody_waited_for_still_count():
+    """A caller interrupted between a request and its reply: the next reply is
+    the right T-join all the same (the skipped one's changes are applied)."""
+    rng = np.random.default_rng(2)
+    g = _two_component_graph(rng)
+    worker = MatchingWorker()
+    try:
+        remote = RemoteSession(worker, g, 1, localize=False)
+        local = TJoinSession(g, 1, localize=False)
+        w1, w2 = g.weight * 2, g.weight[::-1] * 2
+        odd2 = g.odd.copy()
+        odd2[np.flatnonzero(~g.odd[:-1])[:2]] = True
+        remote.start(w1, g.odd)  # never collected
+        second = remote.start(w2, odd2)
+        local.solve(w1, g.odd)
+        assert np.array_equal(second(), local.solve(w2, odd2))
+        assert np.array_equal(remote.solve(w1, g.odd), local.solve(w1, g.odd))
+    finally:
+        worker.close()
+
+
+def test_an_unmatchable_solve_in_the_worker_raises_here_and_the_next_one_works():
+    u = np.array([0, 1])
+    v = np.array([1, 3])
+    odd = np.array([True, False, True, False])  # node 2 has no edge at all
+    g = StripGraph(4, u, v, np.ones(2), np.arange(2), np.zeros(2, np.int64), odd)
+    worker = MatchingWorker()
+    try:
+        remote = RemoteSession(worker, g, 1, localize=False)
+        with pytest.raises(_Unmatchable):
+            remote.solve(np.ones(2), odd)
+        fine = np.array([True, False, False, False])
+        assert remote.solve(np.ones(2), fine).tolist() == [True, True]
+        assert not worker.broken
+    finally:
+        worker.close()
+
+
+@pytest.mark.parametrize("case", ["two fronts", "circle front"])
+def test_stable_search_in_two_processes_equals_one(monkeypatch, case):
+    """Same refinement, bound and nodes (the worker runs the same sessions)."""
+    if case == "two fronts":
+        _, _, problem = _two_fronts(10, 0.3, 1.5)
+    else:
+        problem = _circle_front_problem(16, 1.0, 3)
+    monkeypatch.setattr(tjoin, "_LARGE_COMPONENT", 20)
+    monkeypatch.setattr(tjoin, "_REMOTE_COMPONENT", 20)
+    one = solve_stable_tjoin(problem, parallel=False)
+    two = solve_stable_tjoin(problem, parallel=True)
+    assert two.info["remote"] >= 1 and one.info["remote"] == 0
+    assert one.optimal and two.optimal
+    assert np.array_equal(one.split, two.split)
+    assert np.array_equal(one.opened, two.opened)
+    assert (one.nodes, one.bound, one.objective) == (two.nodes, two.bound, two.objective)
+    assert evaluate_stable(problem, two.split, two.opened, two.grid_x)[0] == pytest.approx(
+        two.objective
+    )
+
+
+def test_parallel_auto_keeps_small_searches_in_this_process():
+    _, _, problem = _two_fronts(10, 0.3, 1.5)
+    assert solve_stable_tjoin(problem).info["remote"] == 0
+    with pytest.raises(InvalidProblemError, match="parallel must be 'auto', True or False"):
+        solve_stable_tjoin(problem, parallel="yes")
