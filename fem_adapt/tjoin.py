@@ -20,8 +20,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 from fractions import Fraction
 from math import lcm
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import coo_matrix, csc_matrix, csr_matrix
@@ -31,6 +33,9 @@ from .errors import InfeasibleRefinementError, InvalidProblemError, SolverError
 from .formulation import RefinementProblem, evaluate
 from .solution import RefinementSolution, make_solution
 from .stripgraph import StripGraph, flip_parity, strip_graph
+
+if TYPE_CHECKING:
+    from .matchworker import MatchingWorker
 
 __all__ = ["solve_tjoin", "min_tjoin", "BACKENDS", "TJoinSession", "TJoinCache"]
 
@@ -965,7 +970,8 @@ class TJoinCache:
         first, each to the one with fewer nodes so far, and a solve matches the
         worker's while this process matches its own.
     remote : int, optional
-        Default ``_REMOTE_COMPONENT``.
+        The smallest component (in nodes) that may go to the worker; default
+        ``_REMOTE_COMPONENT``.
     """
 
     def __init__(
@@ -973,14 +979,13 @@ class TJoinCache:
         g: StripGraph,
         scale: int,
         large: int | None = None,
-        worker=None,
+        worker: MatchingWorker | None = None,
         remote: int | None = None,
     ):
         self.g, self.q = g, int(scale)
         self.large = _LARGE_COMPONENT if large is None else large
         self.worker = worker
         self.remote = _REMOTE_COMPONENT if remote is None else remote
-        self._load = [0, 0]  # nodes of the sessions kept here, and in the worker
         inner = g.v != g.boundary_node
         n = g.n_nodes
         _, self.comp = connected_components(
@@ -1062,16 +1067,21 @@ class TJoinCache:
         if remote:
             from .matchworker import RemoteSession
 
-            # The worker gets the edges' own faces, not the whole graph's array.
+            # The worker gets the edges' own faces, not the whole graph's array
+            # (which may hold more edges: the search graph's loops).
             sub = dataclasses.replace(
-                sub, face=g.face[edges] if g.face.size == g.u.size else g.face
+                sub, face=g.face[edges] if g.face.size >= g.u.size else g.face
             )
             return edges, nodes, RemoteSession(self.worker, sub, self.q, localize=localize)
         return edges, nodes, TJoinSession(sub, self.q, localize=localize)
 
     def _place(self, ids: np.ndarray) -> dict[int, bool]:
         """Whether each new large component ``ids`` goes to the worker: largest
-        first, to whichever side has fewer nodes so far."""
+        first, to whichever side has fewer nodes so far (the worker on a tie:
+        this process also runs the search around the matchings)."""
+        load = [0, 0]  # nodes matched here and in the worker
+        for _, _, session in self.sessions.values():
+            load[int(session.remote)] += session.g.n_nodes
         place = {}
         for c in ids[np.argsort(-self.size[ids], kind="stable")].tolist():
             size = int(self.size[c])
@@ -1079,9 +1089,9 @@ class TJoinCache:
                 self.worker is not None
                 and not self.worker.broken
                 and size >= self.remote
-                and self._load[1] <= _REMOTE_SHARE * self._load[0]
+                and load[1] <= _REMOTE_SHARE * load[0]
             )
-            self._load[int(remote)] += size
+            load[int(remote)] += size
             place[c] = remote
         return place
 
@@ -1111,8 +1121,8 @@ class TJoinCache:
 
         The session sees T only there; elsewhere its weights are made
         non-negative, so that no default-taken negative edge puts T back.
-        Returns ``((edges, nodes, None), used)`` for those components, a part
-        and its T-join as :meth:`solve` keeps them.
+        Returns the function giving ``((edges, nodes, None), used)`` for those
+        components, a part and its T-join as :meth:`solve` keeps them.
         """
         edges, nodes, session, _, edge_comp, node_comp = kept
         e_in = inside[edge_comp]
@@ -1120,7 +1130,8 @@ class TJoinCache:
         w = weight[edges]
         w = np.where(e_in, w, np.abs(w))
         used = session.solve(w, odd[nodes] & n_in)
-        return (edges[e_in], nodes[n_in], None), used[e_in]
+        result = (edges[e_in], nodes[n_in], None), used[e_in]
+        return lambda: result
 
     def _near(self, c: int, weight: np.ndarray, odd: np.ndarray, radius: float):
         """A T-join of component ``c`` that re-solves only around what changed:
@@ -1264,7 +1275,13 @@ class TJoinCache:
         # All parts first: a part that cannot be matched leaves the cache as it was.
         # The worker's are sent first and collected last, so that both
         # processes match at once.
+        # (In the order of the solves without a worker: the small components
+        # first, the first error of that order raised.)
         jobs = [
+            (False, lambda k=kept, i=inside: self._small_solve(k, i, weight, odd))
+            for kept, inside in small_jobs
+        ]
+        jobs += [
             (session.remote, lambda e=edges, n=nodes, s=session: s.start(weight[e], odd[n]))
             for edges, nodes, session in parts
         ]
@@ -1272,14 +1289,11 @@ class TJoinCache:
             (self.sessions[c][2].remote, lambda c=c: self._near(c, weight, odd, near))
             for c in nearby
         ]
-        jobs += [
-            (False, lambda k=kept, i=inside: self._small_solve(k, i, weight, odd))
-            for kept, inside in small_jobs
-        ]
         results = _run_jobs(jobs)
-        joins = results[: len(parts)]
-        near_joins = results[len(parts) : len(parts) + len(nearby)]
-        for part, used in results[len(parts) + len(nearby) :]:
+        n_small = len(small_jobs)
+        joins = results[n_small : n_small + len(parts)]
+        near_joins = results[n_small + len(parts) :]
+        for part, used in results[:n_small]:
             parts.append(part)
             joins.append(used)
         pw, pt, pu = self._proved
@@ -1310,39 +1324,35 @@ class TJoinCache:
 
 def _run_jobs(jobs: list) -> list:
     """Run ``(remote, start)`` jobs, where ``start()`` returns the function that
-    gives the job's result (or, for a local job, the result itself).
+    gives the job's result.
 
     The remote ones start first and are collected last, in the order they were
-    sent (they match in the worker meanwhile). The first error is raised once
-    every remote reply is in, so that the worker's stream stays in step; the
-    local jobs after an error are skipped.
+    sent (they match in the worker meanwhile). Every job runs, whatever fails,
+    so that each session sees the same solves with a worker as without one;
+    the error of the first job that failed (in the list's order) is raised.
     """
-    remote = [i for i, job in enumerate(jobs) if job[0]]
-    local = [i for i, job in enumerate(jobs) if not job[0]]
-    results: list = [None] * len(jobs)
-    error: Exception | None = None
-    started = {}
-    for i in remote:
-        try:
-            started[i] = jobs[i][1]()
-        except Exception as exc:  # noqa: BLE001 - raised below
-            error = error or exc
-    for i in local:
-        if error is not None:
-            break
-        try:
-            out = jobs[i][1]()
-            results[i] = out() if callable(out) else out
-        except Exception as exc:  # noqa: BLE001 - raised below
-            error = error or exc
-    for i in remote:
-        if i in started:
+    errors: dict[int, Exception] = {}
+    finish: dict[int, Callable] = {}
+    for i, (remote, start) in enumerate(jobs):
+        if remote:
             try:
-                results[i] = started[i]()
+                finish[i] = start()
             except Exception as exc:  # noqa: BLE001 - raised below
-                error = error or exc
-    if error is not None:
-        raise error
+                errors[i] = exc
+    results: list = [None] * len(jobs)
+    for i, (remote, start) in enumerate(jobs):
+        if not remote:
+            try:
+                results[i] = start()()
+            except Exception as exc:  # noqa: BLE001 - raised below
+                errors[i] = exc
+    for i, done in finish.items():  # (in the order they were sent)
+        try:
+            results[i] = done()
+        except Exception as exc:  # noqa: BLE001 - raised below
+            errors[i] = exc
+    if errors:
+        raise errors[min(errors)]
     return results
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,21 +24,23 @@ from fem_adapt.tjoin import TJoinCache, TJoinSession, _Unmatchable
 def _solve_or_error(solver, weight, odd, near=None):
     try:
         return solver.solve(weight, odd, near=near)
-    except _Unmatchable:
-        return "unmatchable"
+    except _Unmatchable as exc:
+        return f"unmatchable {sorted(exc.faces.tolist())}"
 
 
 @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
 @given(graphs(), st.sampled_from([1.0, 1e9]), st.sampled_from([None, 1.0]))
 def test_cache_with_a_worker_equals_the_cache_without(graph, share, near):
-    """Every component (share 1e9) or every other one in the worker: the same
-    T-join at every solve, exact or near, and the same unmatchable ones."""
+    """About half the nodes (share 1) or all but one component (1e9) in the
+    worker: the same T-join at every solve, exact or near, and the same
+    unmatchable ones (the same faces named)."""
     n_nodes, u, v, steps = graph
     g = _strip_graph(graph)
     here = TJoinCache(g, 4, large=1)
+    worker = shared_worker()
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(tjoin, "_REMOTE_SHARE", share)
-        there = TJoinCache(g, 4, large=1, worker=shared_worker(), remote=1)
+        there = TJoinCache(g, 4, large=1, worker=worker, remote=1)
         for weight, odd in steps + steps[::-1]:
             for step in (near, None):
                 a = _solve_or_error(here, weight, odd, step)
@@ -48,7 +52,11 @@ def test_cache_with_a_worker_equals_the_cache_without(graph, share, near):
                 if step is None:
                     best = _brute_force(u, v, weight, odd, n_nodes)
                     assert float(weight[b].sum()) == pytest.approx(best)
-    assert not shared_worker().broken
+    assert not worker.broken
+    kept = [s for _, _, s in there.sessions.values()]
+    assert all(s.rebuilt_here == 0 for s in kept if isinstance(s, RemoteSession))
+    if kept:  # (the largest component goes to the worker)
+        assert any(s.remote for s in kept)
 
 
 def _two_component_graph(rng, n=40):
@@ -67,17 +75,21 @@ def _two_component_graph(rng, n=40):
     return g
 
 
-@pytest.mark.parametrize("sigpipe", ["ignored", "default"])
-def test_a_lost_worker_gives_way_to_this_process(sigpipe):
-    """Also with SIGPIPE at its default (gmsh.initialize sets it so), where an
-    unguarded write into the dead worker's pipe would end this process."""
-    if sigpipe == "default":
-        previous = signal.signal(signal.SIGPIPE, signal.SIG_DFL)
-    try:
-        _lose_the_worker()
-    finally:
-        if sigpipe == "default":
-            signal.signal(signal.SIGPIPE, previous)
+def test_a_lost_worker_gives_way_to_this_process():
+    _lose_the_worker()
+
+
+def test_a_lost_worker_with_sigpipe_at_its_default():
+    """gmsh.initialize sets SIGPIPE to its default, where an unguarded write into
+    the dead worker's pipe ends the process (in a child here, so that a failure
+    is a failed test and not a dead test run)."""
+    code = (
+        "import signal, sys; signal.signal(signal.SIGPIPE, signal.SIG_DFL); "
+        f"sys.path[:0] = {[str(Path(__file__).parent)]!r}; "
+        "from test_matchworker import _lose_the_worker; _lose_the_worker(); print('done')"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip().endswith("done"), run.stderr[-2000:]
 
 
 def _lose_the_worker():
@@ -94,8 +106,8 @@ def _lose_the_worker():
     for w in weights[1:]:
         assert np.array_equal(here.solve(w, g.odd), there.solve(w, g.odd))
     assert worker.broken
-    lost = [s for _, _, s in there.sessions.values() if s.remote]
-    assert all(s.fallbacks == 1 for s in lost)
+    lost = [s for _, _, s in there.sessions.values() if isinstance(s, RemoteSession)]
+    assert lost and all(s.rebuilt_here == 1 and not s.remote for s in lost)
 
 
 def test_replies_nobody_waited_for_still_count():
@@ -157,8 +169,94 @@ def test_stable_search_in_two_processes_equals_one(monkeypatch, case):
     )
 
 
-def test_parallel_auto_keeps_small_searches_in_this_process():
+def test_parallel_is_checked():
     _, _, problem = _two_fronts(10, 0.3, 1.5)
-    assert solve_stable_tjoin(problem).info["remote"] == 0
     with pytest.raises(InvalidProblemError, match="parallel must be 'auto', True or False"):
         solve_stable_tjoin(problem, parallel="yes")
+
+
+def test_a_worker_lost_between_request_and_reply_or_interrupted_gives_way():
+    """The worker dies while a solve is out, or a reply is interrupted: the
+    solve is done here, and so are the next ones."""
+    import fem_adapt.matchworker as matchworker
+
+    rng = np.random.default_rng(3)
+    g = _two_component_graph(rng)
+    local = TJoinSession(g, 1, localize=False)
+    for how in ("killed", "interrupted"):
+        worker = MatchingWorker()
+        remote = RemoteSession(worker, g, 1, localize=False)
+        assert np.array_equal(remote.solve(g.weight, g.odd), local.solve(g.weight, g.odd))
+        w = g.weight[::-1].copy()
+        finish = remote.start(w, g.odd)
+        if how == "killed":
+            worker._proc.kill()
+            assert np.array_equal(finish(), local.solve(w, g.odd))
+        else:
+            with pytest.MonkeyPatch.context() as mp:
+
+                def interrupted(stream):
+                    raise KeyboardInterrupt
+
+                mp.setattr(matchworker, "_receive", interrupted)
+                with pytest.raises(KeyboardInterrupt):
+                    finish()
+        assert worker.broken and not remote.remote
+        assert np.array_equal(remote.solve(g.weight, g.odd), local.solve(g.weight, g.odd))
+        assert remote.rebuilt_here == 1
+
+
+def test_a_worker_of_another_process_is_not_used():
+    """A forked child holds its parent's worker: it must solve on its own."""
+    rng = np.random.default_rng(4)
+    g = _two_component_graph(rng)
+    worker = MatchingWorker()
+    try:
+        remote = RemoteSession(worker, g, 1, localize=False)
+        worker._owner = -1  # as a forked child sees it
+        assert np.array_equal(
+            remote.solve(g.weight, g.odd), TJoinSession(g, 1, localize=False).solve(g.weight, g.odd)
+        )
+        assert remote.rebuilt_here == 1 and worker._proc is None
+    finally:
+        worker._owner = __import__("os").getpid()
+        worker.close()
+
+
+def test_jobs_all_run_and_the_first_failure_in_order_is_raised():
+    ran = []
+
+    def job(i, fail=False, remote=False):
+        def start():
+            ran.append(("start", i))
+
+            def done():
+                ran.append(("done", i))
+                if fail:
+                    raise ValueError(i)
+                return i
+
+            return done
+
+        return remote, start
+
+    jobs = [job(0), job(1, fail=True, remote=True), job(2, fail=True), job(3, remote=True)]
+    with pytest.raises(ValueError, match="1"):
+        tjoin._run_jobs(jobs)
+    assert sorted(i for kind, i in ran if kind == "done") == [0, 1, 2, 3]
+    # The remote ones start before any local one runs, and finish after.
+    assert ran[:2] == [("start", 1), ("start", 3)] and ran[-2:] == [("done", 1), ("done", 3)]
+    assert tjoin._run_jobs([job(0), job(1, remote=True)]) == [0, 1]
+
+
+def test_parallel_auto_needs_a_large_graph_and_two_cores(monkeypatch):
+    import fem_adapt.stable as stable
+
+    _, _, problem = _two_fronts(10, 0.3, 1.5)
+    monkeypatch.setattr(tjoin, "_LARGE_COMPONENT", 20)
+    monkeypatch.setattr(tjoin, "_REMOTE_COMPONENT", 20)
+    assert solve_stable_tjoin(problem).info["remote"] == 0  # under _PARALLEL_NODES
+    monkeypatch.setattr(stable, "_PARALLEL_NODES", 10)
+    assert solve_stable_tjoin(problem).info["remote"] >= 1
+    monkeypatch.setattr(stable, "cpu_count", lambda: 1)
+    assert solve_stable_tjoin(problem).info["remote"] == 0
