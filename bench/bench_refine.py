@@ -97,6 +97,14 @@ def naive_faces_out(problem, naive) -> int:
     return int(problem.topology.n_faces + (s == 2).sum() + 3 * (s == 4).sum())
 
 
+def optimality_note(rows) -> str:
+    """What the table may claim about the T-join results: each row's own flag."""
+    unproved = [f"{r['case']} ({r['quads']} quads)" for r in rows if not r["optimal"]]
+    if not unproved:
+        return "Every T-join result is certified optimal."
+    return "T-join results not certified optimal: " + ", ".join(unproved) + "."
+
+
 def fmt(v, spec=".3f"):
     if v is None:
         return "-"
@@ -166,7 +174,7 @@ def main(argv=None) -> int:
         "of radius 0.2 around the centre; airfoil: the NACA 0012 C-grid of `../shared/data` "
         "refined uniformly k times, S = edges with midpoint within 0.02 of the chord line; "
         "cylinder: the paper's hard case (an odd boundary loop mandatory, c = 1) as a 101 x 99 "
-        "annulus. Every T-join result is certified optimal. "
+        f"annulus. {optimality_note(rows)} "
         "The MIP (HiGHS, gap 0) runs up to 2e4 quads with a "
         f"{args.milp_limit:.0f} s limit; `> limit` means it did not prove optimality.\n\n"
         + table

@@ -45,7 +45,13 @@ from typing import Any
 import numpy as np
 from skfem import MeshQuad1
 
-from .errors import EstimatorWarning, FemAdaptError, InvalidMeshError, InvalidProblemError
+from .errors import (
+    EstimatorWarning,
+    FemAdaptError,
+    InvalidMeshError,
+    InvalidProblemError,
+    _preview,
+)
 from .estimate import ESTIMATORS, Indicators
 from .formulation import as_topology, formulate
 from .mark import MARKINGS, Marking, mark
@@ -666,8 +672,12 @@ def _estimate(estimate_fn, solution, k: int, row: dict) -> Indicators:
     for what, values in (("indicators", eta), ("directional indicators", directional)):
         bad = ~(np.isfinite(values) & (values >= 0))
         if bad.any():
+            # The culprits by element (a directional pair is one element's).
+            cells = np.flatnonzero(bad.reshape(-1, m).any(axis=0))
+            first = values.reshape(-1, m)[:, cells[0]]
             raise AdaptError(
-                f"the estimator returned {int(bad.sum())} negative or non-finite {what}",
+                f"the estimator returned {int(bad.sum())} negative or non-finite {what}, "
+                f"at elements {_preview(cells)} (element {cells[0]}: {first.tolist()})",
                 round=k,
                 stage="estimate",
             )

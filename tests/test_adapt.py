@@ -319,6 +319,27 @@ def test_estimator_of_the_wrong_length(case):
         adapt(case.problem, case.mesh, rounds=3, estimator=short)
 
 
+@pytest.mark.parametrize("what", ["eta", "directional"])
+def test_estimator_with_nan_or_negative_values_names_the_elements(case, what):
+    def broken(solution):
+        m = solution.basis.mesh.t.shape[1]
+        eta, directional = np.ones(m), np.ones((2, m))
+        if what == "eta":
+            eta[[3, 7]] = [np.nan, -1.0]
+        else:
+            directional[1, 5] = np.nan
+        return Indicators(eta=eta, directional=directional)
+
+    expected = (
+        r"2 negative or non-finite indicators, at elements \[3, 7\] \(element 3: \[nan\]\)"
+        if what == "eta"
+        else r"1 negative or non-finite directional indicators, at elements \[5\] "
+        r"\(element 5: \[1.0, nan\]\)"
+    )
+    with pytest.raises(AdaptError, match=r"stage estimate: the estimator returned " + expected):
+        adapt(case.problem, case.mesh, rounds=3, estimator=broken)
+
+
 def test_empty_mark(case):
     def zero(solution):
         m = solution.basis.mesh.t.shape[1]

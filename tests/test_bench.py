@@ -61,3 +61,7 @@ def test_bench_refine_pieces():
     row = bench.run_case("grid 12x12", grid(12, 12), bench.circle_crossing, 10.0, 10.0)
     assert row["optimal"] and row["objective"] == pytest.approx(row["milp_objective"])
     assert row["naive_faces"] >= row["faces_out"] > row["quads"]
+    # The header's claim follows the rows' flags (it was a fixed sentence).
+    assert bench.optimality_note([row]) == "Every T-join result is certified optimal."
+    rounded = dict(row, case="rounded", optimal=False)
+    assert "not certified optimal: rounded (144 quads)" in bench.optimality_note([row, rounded])
