@@ -323,13 +323,13 @@ def stable_refiner(c: float = 1.0, *, method: str = "auto", time_limit: float = 
     travel from round to round in the returned
     :class:`~fem_adapt.stable.StableRefinedMesh` (the loop's ``previous``).
     """
-    from .stable import refine_stable
+    from .stable import refine_stable, warm_worker_for
 
     def refine(mesh, split, history, round, previous=None):  # noqa: A002 (the protocol's name)
         regions = getattr(previous, "regions", None)
         # As in simple_refiner: a mesh with a history passed the loop's validation.
         topo = quad_topology(mesh.p, mesh.t, check=history is None)
-        return refine_stable(
+        out = refine_stable(
             mesh,
             split,
             c=c,
@@ -339,6 +339,10 @@ def stable_refiner(c: float = 1.0, *, method: str = "auto", time_limit: float = 
             time_limit=time_limit,
             topology=topo,
         )
+        if method in ("auto", "tjoin"):
+            # The next round refines this mesh: a worker it will use starts now.
+            warm_worker_for(out.mesh.t.shape[1])
+        return out
 
     refine.__name__ = f"stable_refiner(c={c:g})"
     return refine

@@ -2180,6 +2180,21 @@ def _branch_and_bound(
     )
 
 
+def warm_worker_for(n_faces: int) -> bool:
+    """Start the matching worker now if a search on ``n_faces`` quads will use it.
+
+    Its interpreter takes about half a second to import; an adaptive loop
+    calls this after each round, so that the import overlaps the next round's
+    FE solve instead of delaying its search. Returns whether it is (being)
+    started.
+    """
+    if 2 * n_faces < _PARALLEL_NODES or cpu_count() < 2:
+        return False
+    worker = shared_worker()
+    worker.warm()
+    return not worker.broken
+
+
 def _remote_components(search: _Search | None) -> int:
     """Components whose matchings the search's worker process did."""
     cache = None if search is None else search.session

@@ -260,3 +260,30 @@ def test_parallel_auto_needs_a_large_graph_and_two_cores(monkeypatch):
     assert solve_stable_tjoin(problem).info["remote"] >= 1
     monkeypatch.setattr(stable, "cpu_count", lambda: 1)
     assert solve_stable_tjoin(problem).info["remote"] == 0
+
+
+def test_the_loop_starts_the_worker_a_round_ahead(monkeypatch):
+    """stable_refiner warms the worker once the refined mesh is large enough
+    for the next round's search to use it (its import overlaps the FE solve)."""
+    import fem_adapt.matchworker as matchworker
+    import fem_adapt.stable as stable
+    from fem_adapt.adapt import stable_refiner
+    from fem_adapt.meshes import grid
+
+    fresh = MatchingWorker()
+    monkeypatch.setattr(matchworker, "_SHARED", fresh)
+    from fem_adapt import quad_topology
+
+    mesh = grid(6, 6)
+    split = np.zeros(quad_topology(mesh.p, mesh.t).n_edges, dtype=bool)
+    split[0] = True
+    try:
+        stable_refiner(1.0)(mesh, split, None, 0)
+        assert fresh._proc is None  # 2 x 37 faces are far under _PARALLEL_NODES
+        monkeypatch.setattr(stable, "_PARALLEL_NODES", 50)
+        stable_refiner(1.0)(mesh, split, None, 0)
+        assert fresh._proc is not None and fresh._proc.poll() is None
+        monkeypatch.setattr(stable, "cpu_count", lambda: 1)
+        assert not stable.warm_worker_for(10**6)
+    finally:
+        fresh.close()
