@@ -7,6 +7,7 @@ user can find the problem in the input without reading a traceback.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from numbers import Real
 
 import numpy as np
 
@@ -26,6 +27,16 @@ def _preview(values: Sequence[int] | np.ndarray, limit: int = 8) -> str:
     head = ", ".join(str(v) for v in values[:limit])
     more = f", ... ({len(values)} in all)" if len(values) > limit else ""
     return f"[{head}{more}]"
+
+
+def _check_time_limit(time_limit) -> float:
+    """``time_limit`` as a positive float (a 0-d array too); InvalidProblemError otherwise."""
+    limit = time_limit.item() if getattr(time_limit, "shape", None) == () else time_limit
+    if isinstance(limit, (bool, np.bool_)) or not isinstance(limit, (Real, np.number)):
+        limit = None
+    if limit is None or not limit > 0:
+        raise InvalidProblemError(f"time_limit must be a positive number, got {time_limit!r}")
+    return float(limit)
 
 
 class FemAdaptError(Exception):

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import logging
-from numbers import Real
 from typing import Literal
 
-from .errors import InvalidProblemError
+from .errors import InvalidProblemError, _check_time_limit
 from .formulation import RefinementProblem
 from .milp import solve_milp
 from .naive import naive_solution
@@ -63,9 +62,7 @@ def solve(
         )
     if method not in METHODS:
         raise InvalidProblemError(f"method must be one of {METHODS}, got {method!r}")
-    limit = time_limit.item() if getattr(time_limit, "shape", None) == () else time_limit
-    if isinstance(limit, bool) or not isinstance(limit, Real) or not limit > 0:
-        raise InvalidProblemError(f"time_limit must be a positive number, got {time_limit!r}")
+    time_limit = _check_time_limit(time_limit)
     if method == "auto":
         method = "tjoin" if problem.per_face else "milp"
         log.debug("auto solver picked %s", method)

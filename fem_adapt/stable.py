@@ -49,6 +49,7 @@ from .errors import (
     InvalidProblemError,
     MissingRegionsWarning,
     SolverError,
+    _check_time_limit,
     _preview,
     _require_mesh,
 )
@@ -693,6 +694,7 @@ def solve_stable_milp(problem: StableProblem, *, time_limit: float = 60.0) -> St
     region ``o`` (opened), ``x`` (grid inner edges), the grid cells' ``t`` and
     parity pairs.
     """
+    time_limit = _check_time_limit(time_limit)
     start = time.perf_counter()
     base = problem.base
     topo = base.topology
@@ -1787,8 +1789,7 @@ def solve_stable_tjoin(
     ):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
             raise InvalidProblemError(f"{name} must be an integer >= {least}, got {value!r}")
-    if not time_limit > 0:
-        raise InvalidProblemError(f"time_limit must be positive, got {time_limit!r}")
+    time_limit = _check_time_limit(time_limit)
     if not isinstance(skip_frozen_dive, (bool, np.bool_)):
         raise InvalidProblemError(
             f"skip_frozen_dive must be True or False, got {skip_frozen_dive!r}"

@@ -1196,6 +1196,8 @@ def test_load_state_refuses_a_damaged_history(tmp_path, key, edit, culprit):
         ("slack_iterations", -1),
         ("repair_every", 1.5),
         ("time_limit", 0.0),
+        ("time_limit", "10"),  # had raised TypeError from a comparison
+        ("time_limit", True),  # had been taken for 1 s
     ],
 )
 def test_stable_tjoin_options_are_checked(option, value):
@@ -1203,6 +1205,14 @@ def test_stable_tjoin_options_are_checked(option, value):
     problem = formulate_stable(grid(4, 4), [5, 9], c=1.0)
     with pytest.raises(InvalidProblemError, match=option):
         solve_stable_tjoin(problem, **{option: value})
+
+
+@pytest.mark.parametrize("value", [0, -1.0, "10", None, np.array([5.0])])
+def test_stable_milp_time_limit_is_checked(value):
+    problem = formulate_stable(grid(4, 4), [5, 9], c=1.0)
+    with pytest.raises(InvalidProblemError, match="time_limit must be a positive number"):
+        solve_stable_milp(problem, time_limit=value)
+    assert solve_stable_milp(problem, time_limit=np.float64(30)).optimal
 
 
 @pytest.mark.parametrize("c", [1.0, 0.0])
