@@ -89,7 +89,9 @@ def measure(name, k, mesh, split, history, regions, c, milp_limit, rows):
         "optimal": sol.optimal,
         "gap": sol.gap,
         "stable_s": min(stable_s),
-        "solve_s": min(solve_s),
+        # The solve of the same run as the round's minimum (a minimum taken
+        # apart could come from another run than the round's).
+        "solve_s": solve_s[int(np.argmin(stable_s))],
         "simple_s": min(simple_s),
         "ratio": min(stable_s) / min(simple_s),
         "objective": sol.objective,
