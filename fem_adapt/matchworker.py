@@ -48,6 +48,7 @@ __all__ = [
 ]
 
 _HEADER = struct.Struct("<Q")
+_MAX_MESSAGE = 1 << 40
 _PATH_VARIABLE = "FEM_ADAPT_WORKER_PATH"
 # The child's first statements: keep the real stdout for the stream, send
 # fd 1 to stderr, take the caller's sys.path, and only then import.
@@ -106,6 +107,8 @@ def _receive(stream):
     if len(head) < _HEADER.size:
         raise EOFError
     (size,) = _HEADER.unpack(head)
+    if size > _MAX_MESSAGE:  # text in the stream (a header of printable bytes is huge)
+        raise pickle.UnpicklingError(f"a message of {size} bytes: not the worker's stream")
     data = stream.read(size)
     if len(data) < size:
         raise EOFError
@@ -139,7 +142,11 @@ class MatchingWorker:
         if not sys.executable:
             raise OSError("no Python executable to start a worker with")
         env = dict(os.environ)
-        env[_PATH_VARIABLE] = json.dumps([os.path.abspath(p) if p else p for p in sys.path])
+        # This fem_adapt's own folder first: relative entries of sys.path may
+        # mean another folder now than when it was imported.
+        here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        path = [here] + [os.path.abspath(p) for p in sys.path if isinstance(p, str)]
+        env[_PATH_VARIABLE] = json.dumps(path)
         self._proc = subprocess.Popen(
             [sys.executable, "-c", _BOOTSTRAP],
             stdin=subprocess.PIPE,
@@ -161,7 +168,7 @@ class MatchingWorker:
         if self._proc is None and not self.broken and os.getpid() == self._owner:
             try:
                 self._start()
-            except (OSError, ValueError):  # no process to be had
+            except Exception:  # noqa: BLE001 - no process to be had: solve here
                 self.broken = True
 
     def _request(self, message) -> None:
@@ -388,13 +395,15 @@ class RemoteSession:
                 moved = np.flatnonzero(weight != self._weight)
                 flipped = np.flatnonzero(odd != self._odd)
                 ticket = self._worker.submit(self._key, moved, weight[moved], flipped, odd[flipped])
-            except WorkerLost:
-                pass
-            else:
-                # Only once sent (the values are absolute, so a mirror that ran
-                # ahead of the worker would do no harm either).
                 self._weight[moved] = weight[moved]
                 self._odd[flipped] = odd[flipped]
+            except WorkerLost:
+                pass
+            except BaseException:
+                # Interrupted between the send and the mirror: they may differ.
+                self._worker._give_up()
+                raise
+            else:
 
                 def finish() -> np.ndarray:
                     try:

@@ -190,7 +190,9 @@ def test_a_worker_lost_between_request_and_reply_or_interrupted_gives_way():
         w = g.weight[::-1].copy()
         finish = remote.start(w, g.odd)
         if how == "killed":
+            # (Its reply may be in the pipe already: then the next request finds it dead.)
             worker._proc.kill()
+            worker._proc.wait()
             assert np.array_equal(finish(), local.solve(w, g.odd))
         else:
             with pytest.MonkeyPatch.context() as mp:
@@ -201,8 +203,8 @@ def test_a_worker_lost_between_request_and_reply_or_interrupted_gives_way():
                 mp.setattr(matchworker, "_receive", interrupted)
                 with pytest.raises(KeyboardInterrupt):
                     finish()
-        assert worker.broken and not remote.remote
         assert np.array_equal(remote.solve(g.weight, g.odd), local.solve(g.weight, g.odd))
+        assert worker.broken and not remote.remote
         assert remote.rebuilt_here == 1
 
 
@@ -287,3 +289,54 @@ def test_the_loop_starts_the_worker_a_round_ahead(monkeypatch):
         assert not stable.warm_worker_for(10**6)
     finally:
         fresh.close()
+
+
+def test_the_worker_imports_this_fem_adapt_whatever_the_working_directory(tmp_path, monkeypatch):
+    """A relative entry of sys.path ('' in a REPL) means another folder after a
+    chdir: the worker still imports the caller's fem_adapt, not one found there."""
+    fake = tmp_path / "fem_adapt"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise ImportError('not the caller\\'s fem_adapt')\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend("")
+    g = _two_component_graph(np.random.default_rng(5))
+    worker = MatchingWorker()
+    try:
+        remote = RemoteSession(worker, g, 1, localize=False)
+        local = TJoinSession(g, 1, localize=False)
+        assert np.array_equal(remote.solve(g.weight, g.odd), local.solve(g.weight, g.odd))
+        assert remote.rebuilt_here == 0 and not worker.broken
+    finally:
+        worker.close()
+
+
+def test_text_in_the_stream_is_refused_not_waited_for():
+    import io
+    import pickle
+
+    from fem_adapt.matchworker import _receive
+
+    with pytest.raises(pickle.UnpicklingError, match="not the worker's stream"):
+        _receive(io.BytesIO(b"Hello from a sitecustomize print\n"))
+
+
+def test_an_interrupt_after_the_send_gives_the_worker_up(monkeypatch):
+    """Between a request and the caller's copy of what it sent: the two may
+    differ, so the worker is not used again."""
+    g = _two_component_graph(np.random.default_rng(6))
+    worker = MatchingWorker()
+    remote = RemoteSession(worker, g, 1, localize=False)
+    local = TJoinSession(g, 1, localize=False)
+    assert np.array_equal(remote.solve(g.weight, g.odd), local.solve(g.weight, g.odd))
+    submit = worker.submit
+
+    def interrupted(*args):
+        submit(*args)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(worker, "submit", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        remote.start(g.weight * 2, g.odd)
+    assert worker.broken
+    w = g.weight[::-1].copy()
+    assert np.array_equal(remote.solve(w, g.odd), local.solve(w, g.odd))
