@@ -1223,8 +1223,7 @@ class _Search:
         self.scale = scale
         self.worker = None  # a second process for the cache's matchings
         if self.use_session and (
-            parallel is True
-            or (parallel == "auto" and g.n_nodes >= _PARALLEL_NODES and cpu_count() >= 2)
+            parallel is True or (parallel == "auto" and _worker_pays(g.n_nodes))
         ):
             self.worker = shared_worker()
             self.worker.warm()
@@ -2189,11 +2188,16 @@ def warm_worker_for(n_faces: int) -> bool:
     FE solve instead of delaying its search. Returns whether it is (being)
     started.
     """
-    if 2 * n_faces < _PARALLEL_NODES or cpu_count() < 2:
+    if not _worker_pays(2 * n_faces):  # (two strip-graph nodes a face)
         return False
     worker = shared_worker()
     worker.warm()
     return not worker.broken
+
+
+def _worker_pays(n_nodes: int) -> bool:
+    """``parallel="auto"``: whether a search graph of ``n_nodes`` nodes uses the worker."""
+    return n_nodes >= _PARALLEL_NODES and cpu_count() >= 2
 
 
 def _remote_components(search: _Search | None) -> int:

@@ -1059,7 +1059,10 @@ class TJoinCache:
             v=self._local[g.v[edges]],
             weight=weight[edges],
             label=g.label[edges],
-            face=g.face,
+            # The edges' own faces (the array may hold more edges than ``g``:
+            # the search graph's loops), not the whole graph's, which the
+            # worker would be sent.
+            face=g.face[edges] if g.face.size >= g.u.size else g.face,
             odd=odd[nodes],
             node_face=g.node_face[nodes],
         )
@@ -1067,11 +1070,6 @@ class TJoinCache:
         if remote:
             from .matchworker import RemoteSession
 
-            # The worker gets the edges' own faces, not the whole graph's array
-            # (which may hold more edges: the search graph's loops).
-            sub = dataclasses.replace(
-                sub, face=g.face[edges] if g.face.size >= g.u.size else g.face
-            )
             return edges, nodes, RemoteSession(self.worker, sub, self.q, localize=localize)
         return edges, nodes, TJoinSession(sub, self.q, localize=localize)
 
@@ -1156,7 +1154,6 @@ class TJoinCache:
         seeds = seeds[seeds != b]
         if seeds.size == 0:
             return prev_used.copy
-
         # An edge that became dearer by d may send the T-join around it on a detour
         # of up to d edges: the ball grows with the largest change.
         delta = np.abs(w[moved] - prev_w[moved])
@@ -1273,10 +1270,9 @@ class TJoinCache:
             self.builds,
         )
         # All parts first: a part that cannot be matched leaves the cache as it was.
-        # The worker's are sent first and collected last, so that both
-        # processes match at once.
-        # (In the order of the solves without a worker: the small components
-        # first, the first error of that order raised.)
+        # The jobs are listed in the order of the solves without a worker (small
+        # components first), whose first error is raised; _run_jobs sends the
+        # worker's first and collects them last, so that both processes match at once.
         jobs = [
             (False, lambda k=kept, i=inside: self._small_solve(k, i, weight, odd))
             for kept, inside in small_jobs
