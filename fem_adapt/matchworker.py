@@ -63,12 +63,57 @@ class WorkerLost(Exception):
     """The worker process died, broke the protocol, or was given up."""
 
 
+_CGROUP = "/sys/fs/cgroup"
+
+
+def _cgroup_cpus(root: str = _CGROUP, membership: str = "/proc/self/cgroup") -> float | None:
+    """The CPU quota of this process's cgroup in cores (cgroup v2 ``cpu.max``,
+    else v1 ``cpu.cfs_quota_us`` over ``cpu.cfs_period_us``), or None if
+    there is none or it cannot be read.
+
+    A container limited to one core may still see every core of its host in
+    its affinity mask; a worker there would only take turns with the caller.
+    """
+
+    def read(path: str) -> str | None:
+        try:
+            with open(path) as f:
+                return f.read().strip()
+        except (OSError, UnicodeDecodeError):
+            return None
+
+    def ratio(quota: str, period: str) -> float | None:
+        try:
+            q, p = float(quota), float(period)
+        except ValueError:
+            return None
+        return q / p if q > 0 and p > 0 else None
+
+    own = ""
+    for line in (read(membership) or "").splitlines():
+        if line.startswith("0::"):
+            own = line[3:].strip("/")
+    # The process's own cgroup first, then the root (a container's view of its own).
+    for folder in dict.fromkeys([os.path.join(root, own), root]):
+        fields = (read(os.path.join(folder, "cpu.max")) or "").split()
+        if len(fields) == 2 and fields[0] != "max":
+            return ratio(*fields)
+    quota = read(os.path.join(root, "cpu", "cpu.cfs_quota_us"))
+    period = read(os.path.join(root, "cpu", "cpu.cfs_period_us"))
+    return None if quota is None or period is None else ratio(quota, period)
+
+
 def cpu_count() -> int:
-    """Cores this process may run on."""
+    """Cores this process may run on: its affinity mask, capped by its cgroup's
+    CPU quota (rounded down, at least 1)."""
     try:
-        return len(os.sched_getaffinity(0))
+        cores = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not on Linux
-        return os.cpu_count() or 1
+        cores = os.cpu_count() or 1
+    quota = _cgroup_cpus()
+    if quota is not None:
+        cores = min(cores, max(1, int(quota + 1e-9)))
+    return cores
 
 
 class _no_sigpipe:

@@ -340,3 +340,40 @@ def test_an_interrupt_after_the_send_gives_the_worker_up(monkeypatch):
     assert worker.broken
     w = g.weight[::-1].copy()
     assert np.array_equal(remote.solve(w, g.odd), local.solve(w, g.odd))
+
+
+@pytest.mark.parametrize(
+    ("files", "expected"),
+    [
+        ({"cpu.max": "150000 100000"}, 1.5),  # cgroup v2 at the root (a container)
+        ({"cpu.max": "max 100000"}, None),
+        ({"job/cpu.max": "50000 100000", "cpu.max": "max 100000"}, 0.5),  # its own first
+        ({"cpu/cpu.cfs_quota_us": "200000", "cpu/cpu.cfs_period_us": "100000"}, 2.0),  # v1
+        ({"cpu/cpu.cfs_quota_us": "-1", "cpu/cpu.cfs_period_us": "100000"}, None),
+        ({"cpu.max": "garbage"}, None),
+        ({}, None),
+    ],
+)
+def test_cgroup_quota_is_read(tmp_path, files, expected):
+    from fem_adapt.matchworker import _cgroup_cpus
+
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text + "\n")
+    membership = tmp_path / "membership"
+    membership.write_text("4:memory:/x\n0::/job\n")
+    assert _cgroup_cpus(str(tmp_path), str(membership)) == expected
+
+
+def test_cpu_count_is_capped_by_the_quota(monkeypatch):
+    import fem_adapt.matchworker as mw
+
+    monkeypatch.setattr(mw.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    monkeypatch.setattr(mw, "_cgroup_cpus", lambda: 1.5)
+    assert mw.cpu_count() == 1
+    monkeypatch.setattr(mw, "_cgroup_cpus", lambda: 0.2)
+    assert mw.cpu_count() == 1
+    monkeypatch.setattr(mw, "_cgroup_cpus", lambda: None)
+    assert mw.cpu_count() == 4
+    monkeypatch.setattr(mw, "_cgroup_cpus", lambda: 8.0)
+    assert mw.cpu_count() == 4
