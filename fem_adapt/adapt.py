@@ -315,15 +315,24 @@ def simple_refiner(
     return refine
 
 
-def stable_refiner(c: float = 1.0, *, method: str = "auto", time_limit: float = 60.0) -> Refiner:
+def stable_refiner(
+    c: float = 1.0, *, method: str = "auto", time_limit: float = 60.0, gap: float = 0.0
+) -> Refiner:
     """The stable refinement step (paper Problem 13, :func:`fem_adapt.stable.refine_stable`).
 
     Earlier y-regions are either kept frozen or opened into their parent's
     2 x 2 grid; y-configurations go only into parametric squares. The y-regions
     travel from round to round in the returned
     :class:`~fem_adapt.stable.StableRefinedMesh` (the loop's ``previous``).
+    ``method``, ``time_limit`` and ``gap`` (relative optimality tolerance, 0:
+    the optimum) are :func:`~fem_adapt.stable.solve_stable`'s, per round; pass
+    the step as ``adapt(..., refine=stable_refiner(c, gap=1e-3))``.
     """
+    from .errors import _check_gap, _check_time_limit
     from .stable import refine_stable, warm_worker_for
+
+    _check_time_limit(time_limit)
+    _check_gap(gap)
 
     def refine(mesh, split, history, round, previous=None):  # noqa: A002 (the protocol's name)
         regions = getattr(previous, "regions", None)
@@ -338,13 +347,14 @@ def stable_refiner(c: float = 1.0, *, method: str = "auto", time_limit: float = 
             method=method,
             time_limit=time_limit,
             topology=topo,
+            gap=gap,
         )
         if method in ("auto", "tjoin"):
             # The next round refines this mesh: a worker it will use starts now.
             warm_worker_for(out.mesh.t.shape[1])
         return out
 
-    refine.__name__ = f"stable_refiner(c={c:g})"
+    refine.__name__ = f"stable_refiner(c={c:g}" + (f", gap={gap:g})" if gap else ")")
     return refine
 
 

@@ -8,6 +8,7 @@ Usage::
                                      [--ignore-history]
                                      [--solver {auto,tjoin,milp} | --naive]
                                      [--y-max-aspect A] [--time-limit SECONDS]
+                                     [--gap G]
                                      [--stats-json FILE]
                                      [--png FILE [--png-window XMIN XMAX YMIN YMAX]]
                                      [-v | --quiet]
@@ -135,6 +136,16 @@ def _positive(text: str) -> float:
     return value
 
 
+def _relative_gap(text: str) -> float:
+    try:
+        value = _non_negative(text)
+    except argparse.ArgumentTypeError:
+        value = -1.0
+    if not 0 <= value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (subcommands, so that more can be added)."""
     parser = _Parser(
@@ -255,6 +266,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="time limit of the milp solver and of the stable branch and bound, per round "
         "(default 60); on the limit the best refinement found is written, with its bound and "
         "gap in the statistics",
+    )
+    refine.add_argument(
+        "--gap",
+        type=_relative_gap,
+        default=0.0,
+        metavar="G",
+        help="relative optimality tolerance of the stable branch and bound and of the milp "
+        "solver, per round (default 0: prove the optimum); the refinement written is then "
+        "proved within G of the optimum (its bound and gap in the statistics), which on "
+        "hard fronts takes much less time",
     )
     refine.add_argument(
         "--stats-json", metavar="FILE", help="also write the statistics as JSON to FILE"
@@ -554,7 +575,13 @@ def _print_stats(stats: dict, output: str) -> None:
             "objective",
             f"{stats['objective']:g} (bound "
             + ("-" if stats["bound"] is None else f"{stats['bound']:g}")
-            + (", optimal)" if stats["optimal"] else ")"),
+            + (
+                ", optimal)"
+                if stats["optimal"]
+                else ")"
+                if stats.get("gap") is None
+                else f", within {100 * stats['gap']:.3g}%)"
+            ),
         ),
         ("solver", f"{stats['solver']}, {stats['seconds']:.3f} s"),
         ("min angle", f"{stats['min_angle_deg']:.3g} deg"),
@@ -719,6 +746,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                     method=args.solver,
                     time_limit=args.time_limit,
                     topology=topo,
+                    gap=args.gap,
                 )
                 refined, solution = out.refined, out.refined.solution
                 next_regions = out.regions
@@ -727,7 +755,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
                 if args.naive:
                     solution = naive_solution(problem)
                 else:
-                    solution = solve(problem, args.solver, time_limit=args.time_limit)
+                    solution = solve(problem, args.solver, time_limit=args.time_limit, gap=args.gap)
                 refined = apply_refinement(mesh, solution, history=history)
                 next_regions = None
             logger.info("round %d solved: %s", k, solution.summary())

@@ -39,6 +39,19 @@ def _check_time_limit(time_limit) -> float:
     return float(limit)
 
 
+def _check_gap(gap) -> float:
+    """``gap`` (a relative optimality tolerance) as a float in [0, 1); InvalidProblemError
+    otherwise."""
+    value = gap.item() if getattr(gap, "shape", None) == () else gap
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (Real, np.number)):
+        value = None
+    if value is None or not 0 <= value < 1:
+        raise InvalidProblemError(
+            f"gap must be a relative tolerance in [0, 1) (0: prove the optimum), got {gap!r}"
+        )
+    return float(value)
+
+
 class FemAdaptError(Exception):
     """Base class of every error fem-adapt raises on purpose."""
 

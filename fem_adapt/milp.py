@@ -144,10 +144,14 @@ def solve_milp(
             f"{res.message})"
         )
     split = res.x[:n_e] > 0.5
-    optimal = res.status == 0
     bound = getattr(res, "mip_dual_bound", None)
+    # With a gap tolerance, HiGHS's "optimal" means within it: proved only where
+    # the bound meets the objective.
+    optimal = res.status == 0 and (
+        mip_rel_gap == 0 or (bound is not None and bound >= res.fun - 1e-9)
+    )
     if bound is None or not np.isfinite(bound):
-        bound = res.fun if optimal else -np.inf
+        bound = res.fun if res.status == 0 and mip_rel_gap == 0 else -np.inf
     return make_solution(
         problem,
         split,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from typing import Literal
 
-from .errors import InvalidProblemError, _check_time_limit
+from .errors import InvalidProblemError, _check_gap, _check_time_limit
 from .formulation import RefinementProblem
 from .milp import solve_milp
 from .naive import naive_solution
@@ -26,6 +26,7 @@ def solve(
     *,
     time_limit: float = 60.0,
     backend: str = "auto",
+    gap: float = 0.0,
 ) -> RefinementSolution:
     """Solve a refinement problem.
 
@@ -39,6 +40,10 @@ def solve(
         For ``milp``.
     backend : str
         Matching library for ``tjoin``.
+    gap : float
+        For ``milp``: stop once the refinement is proved within this relative
+        gap of the optimum (0, the default: prove the optimum). The T-join is
+        exact in one solve and ignores it.
 
     Returns
     -------
@@ -63,11 +68,12 @@ def solve(
     if method not in METHODS:
         raise InvalidProblemError(f"method must be one of {METHODS}, got {method!r}")
     time_limit = _check_time_limit(time_limit)
+    gap = _check_gap(gap)
     if method == "auto":
         method = "tjoin" if problem.per_face else "milp"
         log.debug("auto solver picked %s", method)
     if method == "tjoin":
         return solve_tjoin(problem, backend=backend)
     if method == "milp":
-        return solve_milp(problem, time_limit=time_limit)
+        return solve_milp(problem, time_limit=time_limit, mip_rel_gap=gap)
     return naive_solution(problem)

@@ -49,6 +49,7 @@ from .errors import (
     InvalidProblemError,
     MissingRegionsWarning,
     SolverError,
+    _check_gap,
     _check_time_limit,
     _preview,
     _require_mesh,
@@ -687,14 +688,17 @@ def _make(problem, split, opened, x, *, solver, seconds, optimal, bound, nodes, 
 # ---------------------------------------------------------------------------
 
 
-def solve_stable_milp(problem: StableProblem, *, time_limit: float = 60.0) -> StableSolution:
+def solve_stable_milp(
+    problem: StableProblem, *, time_limit: float = 60.0, gap: float = 0.0
+) -> StableSolution:
     """Solve Problem 13 with HiGHS: exact, for reference.
 
     Variables: ``s_e``, ``t_h`` and parity pairs of the faces outside regions; per
     region ``o`` (opened), ``x`` (grid inner edges), the grid cells' ``t`` and
-    parity pairs.
+    parity pairs. ``gap`` is HiGHS's relative gap tolerance (0: prove the optimum).
     """
     time_limit = _check_time_limit(time_limit)
+    gap = _check_gap(gap)
     start = time.perf_counter()
     base = problem.base
     topo = base.topology
@@ -752,7 +756,7 @@ def solve_stable_milp(problem: StableProblem, *, time_limit: float = 60.0) -> St
         constraints=rows.constraint(n_var),
         integrality=np.ones(n_var),
         bounds=Bounds(lb, ub),
-        options={"time_limit": float(time_limit), "mip_rel_gap": 0.0, "disp": False},
+        options={"time_limit": float(time_limit), "mip_rel_gap": gap, "disp": False},
     )
     seconds = time.perf_counter() - start
     if res.status == 2:
@@ -761,9 +765,10 @@ def solve_stable_milp(problem: StableProblem, *, time_limit: float = 60.0) -> St
         raise SolverError(f"HiGHS found no stable refinement within {time_limit} s")
     xv = res.x > 0.5
     bound = getattr(res, "mip_dual_bound", None)
-    optimal = res.status == 0
+    # Within a gap tolerance HiGHS says "optimal": proved only where the bound meets.
+    optimal = res.status == 0 and (gap == 0 or (bound is not None and bound >= res.fun - 1e-9))
     if bound is None or not np.isfinite(bound):
-        bound = res.fun if optimal else -np.inf
+        bound = res.fun if res.status == 0 and gap == 0 else -np.inf
     return _make(
         problem,
         xv[:e_n].copy(),
@@ -774,7 +779,7 @@ def solve_stable_milp(problem: StableProblem, *, time_limit: float = 60.0) -> St
         optimal=optimal,
         bound=float(bound),
         nodes=int(getattr(res, "mip_node_count", 0) or 0),
-        info={"status": int(res.status), "message": str(res.message)},
+        info={"status": int(res.status), "message": str(res.message), "gap_tolerance": gap},
     )
 
 
@@ -1472,6 +1477,7 @@ def _lagrange(
     patience: int | None = None,
     close: float = 0.0,
     gap_hint: float | None = None,
+    allowed=lambda upper: 0.0,
 ) -> tuple[float, np.ndarray, _Relaxed]:
     """Best Lagrangian bound of a node by projected subgradient steps (Polyak).
 
@@ -1492,6 +1498,8 @@ def _lagrange(
     there is none (a block's search starts without one; 5% of the whole
     mesh's value there sent the multipliers far off: one local solve of the
     largest component took 0.34 s and its bound fell by 5%).
+    ``allowed(upper)`` is how far under the incumbent ``upper`` a bound may
+    stay and still stop the steps (the search's gap tolerance; 0 for exact).
     Returns the best bound (of an exact solve), its multipliers (on the
     ``_MU_GRID``) and its relaxation.
     """
@@ -1538,9 +1546,9 @@ def _lagrange(
             upper,
             int(out.touched.sum()),
         )
-        if rounded(best_bound) >= upper - 1e-9:
+        if rounded(best_bound) >= upper - allowed(upper) - 1e-9:
             prove()
-            if rounded(best_bound) >= upper - 1e-9:
+            if rounded(best_bound) >= upper - allowed(upper) - 1e-9:
                 break
         wait = _PATIENCE if patience is None else patience
         if upper - rounded(best_bound) <= close + 1e-9:
@@ -1688,6 +1696,7 @@ def solve_stable_tjoin(
     repair_every: int = 20,
     split_blocks: bool | str = "auto",
     parallel: bool | str = "auto",
+    gap: float = 0.0,
 ) -> StableSolution:
     """Exact stable solver: Lagrangian T-join bounds, branching on regions.
 
@@ -1768,6 +1777,14 @@ def solve_stable_tjoin(
         two cores, on search graphs of ``_PARALLEL_NODES`` nodes or more, and
         only with fusion-blossom's kept solvers. ``info["remote"]`` counts the
         components matched in the worker.
+    gap : float
+        Relative optimality tolerance: nodes whose bound lies within ``gap *
+        max(|incumbent|, 1)`` of the incumbent are pruned, so the search may stop
+        with a refinement up to that far above the optimum (``solution.gap``
+        says how far it is proved to be; ``optimal`` is True only when that is
+        0). 0, the default, proves the optimum. For fronts whose relaxation
+        keeps a real gap (the circle rims of bench_stable), or to cut the
+        block searches of very large rounds.
 
     Returns
     -------
@@ -1789,6 +1806,7 @@ def solve_stable_tjoin(
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
             raise InvalidProblemError(f"{name} must be an integer >= {least}, got {value!r}")
     time_limit = _check_time_limit(time_limit)
+    gap = _check_gap(gap)
     if not isinstance(skip_frozen_dive, (bool, np.bool_)):
         raise InvalidProblemError(
             f"skip_frozen_dive must be True or False, got {skip_frozen_dive!r}"
@@ -1808,6 +1826,7 @@ def solve_stable_tjoin(
         "repair_every": repair_every,
         "split_blocks": split_blocks if split_blocks == "auto" else bool(split_blocks),
         "parallel": parallel if parallel == "auto" else bool(parallel),
+        "rel_gap": gap,
     }
     try:
         if backend == "auto" and not _cost_unit(problem)[1]:
@@ -1893,6 +1912,7 @@ def _branch_and_bound(
     repair_every: int,
     split_blocks: bool | str,
     parallel: bool | str = False,
+    rel_gap: float = 0.0,
 ) -> StableSolution:
     import heapq
 
@@ -1913,6 +1933,18 @@ def _branch_and_bound(
         if not np.isfinite(unit) or not np.isfinite(bound):
             return bound
         return float(np.ceil(bound * unit - 1e-6) / unit)
+
+    # Nodes whose bound is within the gap tolerance of the incumbent are pruned;
+    # their bounds stay in the result. A node pruned under an incumbent v keeps
+    # bound >= v - gap * max(|v|, 1), and later incumbents only fall, so the
+    # result is within gap of the optimum (as solution.gap measures it). The
+    # block searches share out one fixed tolerance (``block_allowance``).
+    block_allowance = None
+
+    def allowed(value: float) -> float:
+        if block_allowance is not None:
+            return block_allowance
+        return rel_gap * max(abs(value), 1.0) if np.isfinite(value) else 0.0
 
     def on_feasible(out: _Relaxed) -> float:
         nonlocal best, best_value
@@ -1962,12 +1994,14 @@ def _branch_and_bound(
         # Among equal bounds the newest node first: a depth-first tie-break.
         heap: list[tuple[float, int, np.ndarray, np.ndarray]] = [(-np.inf, 0, state0, mu0)]
         first = True
+        pruned = np.inf  # the least bound of the nodes pruned within the tolerance
         while heap:
             if nodes >= node_limit or time.perf_counter() - start > time_limit:
                 limited = True
                 break
             lb, _, state, mu = heapq.heappop(heap)
-            if lb >= best_value - 1e-9:
+            if lb >= best_value - allowed(best_value) - 1e-9:
+                pruned = min(pruned, lb)
                 continue
             state = _propagate(problem, state)
             if state is None:
@@ -1991,6 +2025,7 @@ def _branch_and_bound(
                     rounded=rounded,
                     close=close,
                     gap_hint=gap_hint,
+                    allowed=allowed,
                 )
                 nodes += 1
                 if (
@@ -2013,6 +2048,7 @@ def _branch_and_bound(
                         rounded=rounded,
                         close=close,
                         gap_hint=gap_hint,
+                        allowed=allowed,
                     )
                     if more[0] > bound:
                         bound, mu, out = more
@@ -2047,7 +2083,8 @@ def _branch_and_bound(
                 time.perf_counter() - start,
             )
             bound = max(bound, lb)  # the parent's bound holds for its children too
-            if bound >= best_value - 1e-9:
+            if bound >= best_value - allowed(best_value) - 1e-9:
+                pruned = min(pruned, bound)
                 first = False
                 continue
             wide = split_blocks is True or (
@@ -2089,7 +2126,7 @@ def _branch_and_bound(
             counter += 1
             heapq.heappush(heap, (bound, -counter, prefix, mu))
         open_bounds = [lb for lb, _, _, _ in heap if lb < best_value]
-        return min([best_value, *open_bounds]), None
+        return min([best_value, pruned, *open_bounds]), None
 
     bound, forked = explore(problem.state.copy(), zero)
     blocks_searched = 0
@@ -2113,6 +2150,13 @@ def _branch_and_bound(
         gap = 0.0
         if np.isfinite(best_value):
             gap_hint = max(best_value - bound0, 1.0)
+        # Each block's search may leave an equal share of the tolerance, taken at
+        # the least max(|v|, 1) over [bound0, incumbent], where the objective will
+        # lie: the blocks' gaps add up to at most the whole one.
+        if rel_gap and np.isfinite(best_value):
+            lo, hi = bound0, best_value
+            least = 1.0 if lo <= 1 and hi >= -1 else min(abs(lo), abs(hi))
+            block_allowance = rel_gap * least / gapped.size
         for b in gapped.tolist():
             mask = label == b
             search.block = mask
@@ -2155,10 +2199,12 @@ def _branch_and_bound(
                 f"{time_limit} s"
             )
         raise InfeasibleRefinementError("no stable refinement satisfies the constraints")
-    bound = min(bound, best_value) if limited else best_value
+    bound = min(bound, best_value)
     if not exact_unit:
         # The relaxations matched rounded weights: no bound is proved.
         bound, limited = -np.inf, True
+    # Proved optimal: the search ended and no node was left within the tolerance.
+    proved = not limited and bound >= best_value - 1e-9
     split, opened, x = best
     log.debug("stable tjoin: %d nodes, %d regions, %s", nodes, r, "limited" if limited else "exact")
     return _make(
@@ -2168,10 +2214,11 @@ def _branch_and_bound(
         x,
         solver="tjoin",
         seconds=time.perf_counter() - start,
-        optimal=not limited,
+        optimal=proved,
         bound=bound,
         nodes=nodes,
         info={
+            "gap_tolerance": float(rel_gap),
             "regions": r,
             "root_bound": float(root_bound),
             "blocks": blocks_searched,
@@ -2209,13 +2256,16 @@ def _remote_components(search: _Search | None) -> int:
 
 
 def solve_stable(
-    problem: StableProblem, method: str = "auto", *, time_limit: float = 60.0
+    problem: StableProblem, method: str = "auto", *, time_limit: float = 60.0, gap: float = 0.0
 ) -> StableSolution:
-    """Solve a stable problem: ``auto``/``tjoin`` (exact, fast) or ``milp`` (reference)."""
+    """Solve a stable problem: ``auto``/``tjoin`` (exact, fast) or ``milp`` (reference).
+
+    ``gap``: relative optimality tolerance (0, the default: prove the optimum).
+    """
     if method in ("auto", "tjoin"):
-        return solve_stable_tjoin(problem, time_limit=time_limit)
+        return solve_stable_tjoin(problem, time_limit=time_limit, gap=gap)
     if method == "milp":
-        return solve_stable_milp(problem, time_limit=time_limit)
+        return solve_stable_milp(problem, time_limit=time_limit, gap=gap)
     raise InvalidProblemError(f"method must be 'auto', 'tjoin' or 'milp', got {method!r}")
 
 
@@ -2552,6 +2602,7 @@ def refine_stable(
     method: str = "auto",
     time_limit: float = 60.0,
     topology: QuadTopology | None = None,
+    gap: float = 0.0,
 ) -> StableRefinedMesh:
     """Formulate, solve and apply one stable round.
 
@@ -2563,7 +2614,8 @@ def refine_stable(
     c, forbid, no_y, history, regions
         As for :func:`formulate_stable`.
     method : {"auto", "tjoin", "milp"}
-        As for :func:`solve_stable`; ``time_limit`` bounds it.
+        As for :func:`solve_stable`; ``time_limit`` bounds it, ``gap`` is its
+        relative optimality tolerance (0: the optimum).
     topology : QuadTopology, optional
         ``mesh``'s topology, if already built.
 
@@ -2584,9 +2636,10 @@ def refine_stable(
     from .formulation import as_topology
 
     _require_mesh(mesh, "refine_stable")  # before the solve, which apply_stable would waste
+    _check_gap(gap)
     topo = topology if topology is not None else as_topology(mesh)
     problem = formulate_stable(
         topo, split, c=c, forbid=forbid, no_y=no_y, history=history, regions=regions
     )
-    solution = solve_stable(problem, method, time_limit=time_limit)
+    solution = solve_stable(problem, method, time_limit=time_limit, gap=gap)
     return apply_stable(mesh, solution, history=history)

@@ -1234,3 +1234,132 @@ def test_stable_infeasible_with_every_edge_fixed(c):
         solve_stable_milp(problem)
     with pytest.raises(InfeasibleRefinementError):
         solve_stable_tjoin(problem)
+
+
+def _check_within(sol, optimum: float, gap: float) -> None:
+    """What a gap tolerance promises: a true cost, a valid bound, within the tolerance."""
+    assert evaluate_stable(sol.problem, sol.split, sol.opened, sol.grid_x)[0] == pytest.approx(
+        sol.objective
+    )
+    assert sol.bound <= optimum + 1e-9 <= sol.objective + 2e-9
+    assert sol.gap <= gap + 1e-12
+    assert sol.objective - optimum <= gap * max(abs(sol.objective), 1.0) + 1e-9
+    assert not sol.optimal or sol.objective == pytest.approx(optimum)
+    assert sol.info["gap_tolerance"] == gap
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+@given(
+    size=st.integers(3, 6),
+    rounds=st.integers(2, 3),
+    seed=st.integers(0, 2**32 - 1),
+    gap=st.sampled_from([0.003, 0.02, 0.1, 0.5]),
+)
+def test_a_gap_tolerance_stays_within_it_over_rounds(size, rounds, seed, gap):
+    rng = np.random.default_rng(seed)
+    mesh, history, regions = jittered_grid(size, size, seed=int(rng.integers(1000))), None, None
+    for _ in range(rounds):
+        topo = quad_topology(mesh.p, mesh.t)
+        mandatory = rng.random(topo.n_edges) < rng.choice([0.05, 0.15])
+        mandatory[rng.integers(topo.n_edges)] = True
+        c = float(rng.choice([0.5, 1.0, 2.0, 10.0, 100.0]))  # 100: negative objectives
+        problem = formulate_stable(mesh, mandatory, c=c, history=history, regions=regions)
+        exact = solve_stable_tjoin(problem)
+        assert exact.optimal
+        _check_within(solve_stable_tjoin(problem, gap=gap), exact.objective, gap)
+        out = apply_stable(mesh, exact, history=history)
+        mesh, history, regions = out.mesh, out.history, out.regions
+
+
+@pytest.mark.parametrize("gap", [0.002, 0.01, 0.05])
+def test_a_gap_tolerance_cuts_the_search_of_a_dense_front(gap):
+    """The circle front keeps a real Lagrangian gap: the exact search branches."""
+    problem = _circle_front_problem(40, 1.0, 3)
+    exact = solve_stable_tjoin(problem)
+    within = solve_stable_tjoin(problem, gap=gap)
+    assert exact.optimal and exact.nodes > 10
+    _check_within(within, exact.objective, gap)
+    assert within.nodes < exact.nodes
+
+
+def test_a_gap_tolerance_in_the_block_searches_adds_up_to_at_most_the_whole_one():
+    _, _, problem = _two_fronts(24, 0.2, 1.0)
+    exact = solve_stable_tjoin(problem, split_blocks=True)
+    assert exact.optimal and exact.info["blocks"] >= 2
+    for gap in (1e-4, 3e-3, 3e-2):
+        _check_within(solve_stable_tjoin(problem, split_blocks=True, gap=gap), exact.objective, gap)
+
+
+def test_the_stable_milp_takes_a_gap_tolerance():
+    problem = _circle_front_problem(12, 1.0, 3)
+    exact = solve_stable_milp(problem, time_limit=60)
+    within = solve_stable_milp(problem, time_limit=60, gap=0.05)
+    assert exact.optimal
+    _check_within(within, exact.objective, 0.05)
+
+
+@pytest.mark.parametrize("value", [-0.1, 1.0, float("nan"), "0.01", True, None])
+def test_the_gap_tolerance_is_checked(value):
+    from fem_adapt.adapt import stable_refiner
+
+    problem = formulate_stable(grid(4, 4), [5, 9], c=1.0)
+    for call in (
+        lambda: solve_stable_tjoin(problem, gap=value),
+        lambda: solve_stable_milp(problem, gap=value),
+        lambda: stable_refiner(1.0, gap=value),
+        lambda: solve(formulate(grid(4, 4), [5, 9]), "milp", gap=value),
+    ):
+        with pytest.raises(InvalidProblemError, match="gap must be a relative tolerance"):
+            call()
+
+
+def test_cli_refine_gap(tmp_path, capsys):
+    from fem_adapt.io import write_mesh
+
+    src = tmp_path / "in.vtu"
+    write_mesh(src, grid(30, 30))
+    ring = "np.abs(np.hypot(x - 0.37, y - 0.41) - 0.2) < 0.02"
+    runs = {}
+    for gap in ("0", "0.05"):
+        stats = tmp_path / f"stats{gap}.json"
+        args = ["refine", str(src), "-o", str(tmp_path / f"out{gap}.vtu"), "--split-where", ring]
+        assert main([*args, "--rounds", "3", "--gap", gap, "--stats-json", str(stats)]) == 0
+        runs[gap] = json.loads(stats.read_text())
+        printed = capsys.readouterr().out
+    assert all(r["optimal"] and r["gap"] == 0 for r in runs["0"])
+    assert all(r["gap"] <= 0.05 for r in runs["0.05"])
+    # The first round's problem is the same in both runs: within 5% of its optimum.
+    first, exact = runs["0.05"][0], runs["0"][0]
+    assert exact["objective"] <= first["objective"] <= 1.05 * exact["objective"]
+    for k, r in enumerate(runs["0.05"], start=1):
+        block = printed.split(f"round {k}\n")[1].split("round ")[0]
+        assert ("optimal)" in block) == r["optimal"]
+        assert r["optimal"] or f"within {100 * r['gap']:.3g}%)" in block
+    assert not all(r["optimal"] for r in runs["0.05"])  # the tolerance was used
+    bad = ["refine", str(src), "-o", str(tmp_path / "x.vtu"), "--split-where", ring, "--gap", "1"]
+    assert main(bad) == 2
+    assert "--gap: expected a number in [0, 1), got '1'" in capsys.readouterr().err
+
+
+def test_the_stable_refiner_passes_its_gap_on():
+    from fem_adapt.adapt import stable_refiner
+
+    mesh = grid(20, 20)
+    topo = quad_topology(mesh.p, mesh.t)
+    inside = np.hypot(topo.p[0] - 0.37, topo.p[1] - 0.41) < 0.2
+    split = inside[topo.edges[0]] != inside[topo.edges[1]]
+    out = stable_refiner(1.0, gap=0.05)(mesh, split, None, 1)
+    assert out.refined.solution.info["gap_tolerance"] == 0.05
+    assert out.refined.solution.gap <= 0.05
+
+
+def test_the_simple_milp_with_a_gap_is_optimal_only_where_proved():
+    from fem_adapt import solve
+
+    problem = formulate(grid(12, 12), np.arange(0, 300, 7), c=1.0)
+    exact = solve(problem, "milp")
+    within = solve(problem, "milp", gap=0.2)
+    assert exact.optimal
+    assert within.bound <= exact.objective + 1e-9 <= within.objective + 2e-9
+    assert within.optimal == (within.bound >= within.objective - 1e-9)
+    assert within.objective <= exact.objective + 0.2 * within.objective + 1e-9
