@@ -7,7 +7,9 @@ side by side (alternating, twice, the minimum kept), and, up to
 2e4 quads, the stable MIP on the same problem. Then the same for the rounds of
 the adaptive L-shape loop with the stable refinement (Q1, Doerfler 0.5,
 anisotropic marks; each round's mesh, S and y-regions as the loop had them).
-Writes ``bench/RESULTS_stable.md``.
+The stable searches that branch (circle rims, the largest adaptive rounds) are
+solved again with a gap tolerance (``solve_stable_tjoin(gap=...)``) for a second
+table: time, nodes and the gap proved. Writes ``bench/RESULTS_stable.md``.
 """
 
 from __future__ import annotations
@@ -46,10 +48,16 @@ def circle_rim(topo):
     return inside[topo.edges[0]] != inside[topo.edges[1]]
 
 
+#: Gap tolerances tried on the searches that branch (more than this many nodes).
+GAPS = (1e-4, 1e-3, 1e-2)
+GAP_MIN_NODES = 10
+
+
 def measure(name, k, mesh, split, history, regions, c, milp_limit, rows):
     """One stable round of ``mesh`` (S = ``split``, a mask or a function of the
     topology) against a simple round of the same mesh; appends a row and
-    returns the stable round's output."""
+    returns the stable round's output. A search of more than ``GAP_MIN_NODES``
+    nodes is run again with each tolerance of ``GAPS`` (``row["gap_runs"]``)."""
     select = split if callable(split) else (lambda topo: split)
     stable_s, solve_s, simple_s = [], [], []
     # Stable and simple rounds alternate twice, and the minimum of each is kept:
@@ -107,6 +115,22 @@ def measure(name, k, mesh, split, history, regions, c, milp_limit, rows):
             row["milp_obj"] = ref.objective
         except SolverError:  # HiGHS found no refinement at all within the limit
             row["milp_s"] = float("inf")
+    row["gap_runs"] = []
+    if sol.nodes > GAP_MIN_NODES:
+        for gap in GAPS:
+            t0 = time.perf_counter()
+            within = solve_stable_tjoin(problem, time_limit=60.0, gap=gap)
+            row["gap_runs"].append(
+                {
+                    "tolerance": gap,
+                    "seconds": time.perf_counter() - t0,
+                    "nodes": within.nodes,
+                    "objective": within.objective,
+                    "bound": within.bound,
+                    "gap": within.gap,
+                    "limited": within.gap > gap,  # stopped by the time limit first
+                }
+            )
     rows.append(row)
     print(
         f"{name} round {k}: {topo.n_faces} quads, stable {row['stable_s']:.3f} s, "
@@ -186,6 +210,8 @@ def main(argv=None) -> int:
         )
     table = "\n".join(lines)
     print(table)
+    gap_table = "\n".join(gap_lines(rows))
+    print(gap_table)
     args.out.write_text(
         "# Stable refinement benchmark\n\n"
         f"`python bench/bench_stable.py` on {platform.machine()}, Python "
@@ -200,9 +226,36 @@ def main(argv=None) -> int:
         "the MIP (HiGHS, gap 0, "
         f"{args.milp_limit:.0f} s limit) solves the same stable problem up to 2e4 quads.\n\n"
         + table
-        + "\n"
+        + "\n\n## With a gap tolerance\n\n"
+        "The searches above of more than "
+        f"{GAP_MIN_NODES} nodes, solved again with `solve_stable_tjoin(gap=G)` (CLI "
+        "`fem-adapt refine --gap G`): nodes within G of the incumbent are pruned, so the "
+        "refinement is proved within G of the optimum. Search time only (the solve column "
+        "above), one run each.\n\n" + gap_table + "\n"
     )
     return 0
+
+
+def gap_lines(rows) -> list[str]:
+    """The gap-tolerance table: one line per (round, tolerance)."""
+    lines = [
+        "| case | round | quads | exact search s (nodes, gap) | G | search s | nodes | "
+        "objective (exact's) | gap proved |",
+        "|" + "---|" * 9,
+    ]
+    for r in rows:
+        exact = (
+            f"{r['solve_s']:.2f} ({r['nodes']}, {100 * r['gap']:.2f}%)"
+            if r["optimal"] or r["gap"] > 0
+            else "-"
+        )
+        for g in r.get("gap_runs", []):
+            lines.append(
+                f"| {r['case']} | {r['round']} | {r['quads']} | {exact} | {g['tolerance']:g} | "
+                f"{g['seconds']:.2f}{' (limit)' if g['limited'] else ''} | {g['nodes']} | "
+                f"{g['objective']:.0f} ({r['objective']:.0f}) | {100 * g['gap']:.3f}% |"
+            )
+    return lines
 
 
 if __name__ == "__main__":

@@ -38,6 +38,18 @@ def test_bench_stable_pieces(capsys):
         if r["milp_obj"] is not None:  # the exact solvers agree
             assert r["objective"] == pytest.approx(r["milp_obj"])
     assert rows[0]["milp_obj"] is not None
+    # A front that branches is solved again with each gap tolerance, within it.
+    front: list[dict] = []
+    bench.run("grid 40x40 circle rim", 40, bench.circle_rim, 3, 1.0, 0, front)
+    branched = [r for r in front if r["gap_runs"]]
+    assert branched, "no search branched: the gap table would be empty"
+    for r in branched:
+        assert [g["tolerance"] for g in r["gap_runs"]] == list(bench.GAPS)
+        for g in r["gap_runs"]:
+            assert g["bound"] <= r["objective"] + 1e-9 <= g["objective"] + 2e-9
+            assert g["gap"] <= g["tolerance"] and not g["limited"]
+    lines = bench.gap_lines(front)
+    assert len(lines) == 2 + sum(len(r["gap_runs"]) for r in front)
 
 
 def test_bench_loop_pieces():
