@@ -311,7 +311,8 @@ def simple_refiner(
         problem = formulate(topo, split, c=c, scheme=scheme, no_y=no_y)
         return apply_refinement(mesh, solve_refinement(problem, method), history=history)
 
-    refine.__name__ = f"simple_refiner(c={c:g}, y_faces={y_faces})"
+    # The name the loop records with a run's options (a resumed run must match it).
+    refine.__name__ = refine.__qualname__ = f"simple_refiner(c={c:g}, y_faces={y_faces})"
     return refine
 
 
@@ -354,7 +355,8 @@ def stable_refiner(
             warm_worker_for(out.mesh.t.shape[1])
         return out
 
-    refine.__name__ = f"stable_refiner(c={c:g}" + (f", gap={gap:g})" if gap else ")")
+    name = f"stable_refiner(c={c:g}" + (f", gap={gap:g})" if gap else ")")
+    refine.__name__ = refine.__qualname__ = name  # as simple_refiner's
     return refine
 
 

@@ -233,6 +233,26 @@ def test_resume_checks_the_options(case, tmp_path):
     assert info.value.stage == "resume"
 
 
+def test_resume_checks_the_refiners_gap(case, tmp_path):
+    """A refiner's settings are part of the options a resumed run must match."""
+    from fem_adapt.adapt import stable_refiner
+
+    adapt(case.problem, case.mesh, rounds=2, out=tmp_path, refine=stable_refiner(1.0))
+    with pytest.raises(AdaptError, match="refine: saved 'stable_refiner.c=1.', this run"):
+        adapt(
+            case.problem,
+            case.mesh,
+            rounds=4,
+            out=tmp_path,
+            resume=True,
+            refine=stable_refiner(1.0, gap=0.01),
+        )
+    resumed = adapt(
+        case.problem, case.mesh, rounds=3, out=tmp_path, resume=True, refine=stable_refiner(1.0)
+    )
+    assert len(resumed.rows) == 3
+
+
 def test_resume_refuses_another_element(case, tmp_path):
     """A Q1 run resumed with Q2 would mix two studies in one history."""
     adapt(case.problem, case.mesh, rounds=2, out=tmp_path)
