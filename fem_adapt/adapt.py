@@ -349,6 +349,7 @@ def stable_refiner(
             time_limit=time_limit,
             topology=topo,
             gap=gap,
+            check_history=history is None,  # the loop's own history, validated
         )
         if method in ("auto", "tjoin"):
             # The next round refines this mesh: a worker it will use starts now.
@@ -858,6 +859,26 @@ def _check_input_mesh(mesh, what: str) -> None:
         raise InvalidMeshError(f"{what}: {e}") from None
 
 
+def _check_saved_history(mesh, history) -> None:
+    """Refuse a saved history that does not map onto its mesh's corners."""
+    from types import SimpleNamespace
+
+    from .stable import HISTORY_RTOL, _history_mismatch
+
+    if history.n_faces != mesh.t.shape[1]:
+        raise InvalidMeshError(
+            f"the saved history describes {history.n_faces} cells, its mesh has "
+            f"{mesh.t.shape[1]}"
+        )
+    cells = SimpleNamespace(p=mesh.p, t=mesh.t, n_faces=mesh.t.shape[1])
+    far, worst = _history_mismatch(cells, history, rtol=HISTORY_RTOL)
+    if far.size:
+        raise InvalidMeshError(
+            f"the saved history does not describe its mesh: cells {_preview(far)} map to "
+            f"points up to {worst:.3g} away from their corners"
+        )
+
+
 def _check_initial_budget(mesh, problem, max_elements, max_dofs) -> None:
     """The first mesh over the budget: refused, since solving it would break the
     budget's promise (a run never solves more than it allows)."""
@@ -1342,9 +1363,10 @@ def _load_state(data) -> _State:
         origin_corners=np.array(data["origin_corners"]),
     )
     # A damaged file (the rounds are written atomically) is refused here, so that
-    # the round before is taken instead; the refiners skip this check for meshes
+    # the round before is taken instead; the refiners skip these checks for meshes
     # with a history.
     _check_input_mesh(mesh, "the saved mesh")
+    _check_saved_history(mesh, history)
     previous = RefinedMesh(
         mesh=mesh,
         parent=np.array(data["refined_parent"]),

@@ -332,8 +332,9 @@ def _history_mismatch(topo, history, rtol: float = 0.5) -> tuple[np.ndarray, flo
     return (np.concatenate(far) if far else np.zeros(0, dtype=np.int64)), worst
 
 
-def _check_state(topo: QuadTopology, history, regions: YRegions) -> None:
-    """Check that ``history`` and ``regions`` describe the mesh of ``topo``.
+def _check_state(topo: QuadTopology, history, regions: YRegions, geometry: bool = True) -> None:
+    """Check that ``history`` and ``regions`` describe the mesh of ``topo``
+    (``geometry``: also that the history maps onto its corners).
 
     A history or regions of another mesh would give a wrong stable problem (or a
     numpy error far from the cause); regions without a history would read the
@@ -350,13 +351,13 @@ def _check_state(topo: QuadTopology, history, regions: YRegions) -> None:
             raise InvalidProblemError(
                 f"history describes {n} faces, the mesh has {m}: it belongs to another mesh"
             )
-        far, worst = _history_mismatch(topo, history)
-        if far.size and np.isnan(worst):
+        far, worst = _history_mismatch(topo, history) if geometry else ((), 0.0)
+        if len(far) and np.isnan(worst):
             raise InvalidProblemError(
                 f"history is not finite: the parametric or origin corners of faces "
                 f"{_preview(far)} hold NaN or infinity"
             )
-        if far.size:
+        if len(far):
             raise InvalidProblemError(
                 f"history does not describe this mesh: the parametric corners of faces "
                 f"{_preview(far)} map to points up to {worst:.3g} away from their "
@@ -450,6 +451,7 @@ def formulate_stable(
     no_y=None,
     history=None,
     regions: YRegions | None = None,
+    check_history: bool = True,
 ) -> StableProblem:
     """Build a stable problem (Problem 13) on a mesh with refinement history.
 
@@ -464,6 +466,11 @@ def formulate_stable(
         Parametric corners of the faces; None means ``mesh`` is the original.
     regions : YRegions, optional
         The y-regions of ``mesh`` (see :func:`apply_stable`); None means none.
+    check_history : bool
+        Check that ``history`` describes this mesh's geometry (its parametric
+        corners, mapped through their origin quads, land on the faces' corners).
+        The adaptive loop turns it off for the histories it made itself (and
+        validated); the face count and the regions are always checked.
 
     Raises
     ------
@@ -484,7 +491,7 @@ def formulate_stable(
     topo = as_topology(mesh)
     m = topo.n_faces
     regions = regions if regions is not None else YRegions.empty()
-    _check_state(topo, history, regions)
+    _check_state(topo, history, regions, geometry=bool(check_history))
     c_arr = cost_array(c)
     if c_arr.ndim == 2:
         raise InvalidProblemError("the stable formulation takes constant or per-face costs")
@@ -2603,6 +2610,7 @@ def refine_stable(
     time_limit: float = 60.0,
     topology: QuadTopology | None = None,
     gap: float = 0.0,
+    check_history: bool = True,
 ) -> StableRefinedMesh:
     """Formulate, solve and apply one stable round.
 
@@ -2618,6 +2626,8 @@ def refine_stable(
         relative optimality tolerance (0: the optimum).
     topology : QuadTopology, optional
         ``mesh``'s topology, if already built.
+    check_history : bool
+        As for :func:`formulate_stable`.
 
     Returns
     -------
@@ -2639,7 +2649,14 @@ def refine_stable(
     _check_gap(gap)
     topo = topology if topology is not None else as_topology(mesh)
     problem = formulate_stable(
-        topo, split, c=c, forbid=forbid, no_y=no_y, history=history, regions=regions
+        topo,
+        split,
+        c=c,
+        forbid=forbid,
+        no_y=no_y,
+        history=history,
+        regions=regions,
+        check_history=check_history,
     )
     solution = solve_stable(problem, method, time_limit=time_limit, gap=gap)
     return apply_stable(mesh, solution, history=history)

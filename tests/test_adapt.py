@@ -814,7 +814,7 @@ def test_the_first_mesh_is_checked_as_read_mesh_checks_it(case):
         adapt(case.problem, MeshQuad1(p, t), rounds=2)
 
 
-@pytest.mark.parametrize("damage", ["truncated", "garbage", "objects", "crack"])
+@pytest.mark.parametrize("damage", ["truncated", "garbage", "objects", "crack", "history"])
 def test_resume_steps_back_over_a_damaged_last_round(case, tmp_path, caplog, damage):
     """A damaged last state file had stopped the resume ('round 0, stage resume', or
     numpy's allow_pickle message); the round before is as good a start."""
@@ -826,6 +826,16 @@ def test_resume_steps_back_over_a_damaged_last_round(case, tmp_path, caplog, dam
         last.write_bytes(b"not a numpy file at all")
     elif damage == "objects":
         np.savez(last, rows=np.array([{"a": 1}], dtype=object))
+    elif damage == "history":  # one cell's parametric corners moved: checked on resume
+        last = next(
+            path
+            for path in sorted((tmp_path / "state").glob("round_*.npz"))[::-1]
+            if not bool(np.load(path)["final"])
+        )
+        data = dict(np.load(last, allow_pickle=False))
+        data["param"] = data["param"].copy()
+        data["param"][:, :, 3] = data["param"][:, ::-1, 3]  # corners reversed
+        np.savez(last, **data)
     else:  # a cell's shared corner gets a copy of its own: the saved mesh cracks
         last = next(
             path

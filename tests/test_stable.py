@@ -924,6 +924,7 @@ def _two_rounds():
 def test_formulate_stable_refuses_a_history_or_regions_of_another_mesh():
     """Each had given a numpy error, a misleading 'infeasible' or a message about
     vertices far from the cause."""
+    from fem_adapt import MissingRegionsWarning
     from fem_adapt.errors import InvalidProblemError
     from fem_adapt.stable import YRegions
 
@@ -956,6 +957,13 @@ def test_formulate_stable_refuses_a_history_or_regions_of_another_mesh():
         with pytest.raises(InvalidProblemError, match=message):
             mesh = same_size if "does not describe" in message else out.mesh
             formulate_stable(mesh, [0] if mesh is same_size else split, **kwargs)
+    # check_history=False (the loop's, for its own histories) skips the geometry only.
+    with pytest.warns(MissingRegionsWarning):
+        unchecked = formulate_stable(same_size, [0], history=out.history, check_history=False)
+    assert unchecked.topology.n_faces == n
+    for kwargs, message in cases[:-1]:
+        with pytest.raises(InvalidProblemError, match=message):
+            formulate_stable(out.mesh, split, check_history=False, **kwargs)
 
 
 def test_a_history_with_y_children_but_no_regions_warns():
