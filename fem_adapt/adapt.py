@@ -867,8 +867,7 @@ def _check_saved_history(mesh, history) -> None:
 
     if history.n_faces != mesh.t.shape[1]:
         raise InvalidMeshError(
-            f"the saved history describes {history.n_faces} cells, its mesh has "
-            f"{mesh.t.shape[1]}"
+            f"the saved history describes {history.n_faces} cells, its mesh has {mesh.t.shape[1]}"
         )
     cells = SimpleNamespace(p=mesh.p, t=mesh.t, n_faces=mesh.t.shape[1])
     far, worst = _history_mismatch(cells, history, rtol=HISTORY_RTOL)

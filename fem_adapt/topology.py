@@ -8,6 +8,7 @@ as scikit-fem numbers the facets of a quadrilateral, and the edge list equals
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -253,6 +254,37 @@ def _strips(face_edges: np.ndarray, n_edges: int) -> tuple[int, np.ndarray]:
     return int(n_strips), strips
 
 
+#: The topologies of the last few meshes built, newest last: (p, t) as weak
+#: references, whether the mesh was checked, the topology. The adaptive loop
+#: builds each mesh's topology three times otherwise (validation of the round
+#: that made it, as output; the next round's refinement; its validation, as input).
+_RECENT: list[tuple[weakref.ref, weakref.ref, list, QuadTopology]] = []
+_RECENT_SIZE = 2
+
+
+def _recent(p, t) -> tuple[list, QuadTopology] | None:
+    """The kept topology of exactly these arrays, if they cannot have changed since:
+    the same objects, still read-only (the build freezes them)."""
+    if not (isinstance(p, np.ndarray) and isinstance(t, np.ndarray)):
+        return None
+    if p.flags.writeable or t.flags.writeable:
+        return None
+    for p_ref, t_ref, checked, topo in _RECENT:
+        if p_ref() is p and t_ref() is t:
+            return checked, topo
+    return None
+
+
+def _remember(p, t, topo: QuadTopology, checked: bool) -> None:
+    """Keep ``topo`` for the arrays as given (frozen here, as the topology's own are)."""
+    if not (isinstance(p, np.ndarray) and isinstance(t, np.ndarray)):
+        return
+    _frozen(p, t)
+    _RECENT[:] = [entry for entry in _RECENT if entry[0]() is not None and entry[1]() is not None]
+    _RECENT.append((weakref.ref(p), weakref.ref(t), [checked], topo))
+    del _RECENT[:-_RECENT_SIZE]
+
+
 def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTopology:
     """Build the topology of a quad mesh.
 
@@ -267,7 +299,21 @@ def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTo
     ------
     InvalidMeshError
         For invalid arrays, or an edge shared by more than two cells.
+
+    Notes
+    -----
+    ``p`` and ``t`` are made read-only (as given, and as converted). The
+    topologies of the last two meshes are kept, keyed by these array objects,
+    and returned again for the same, still read-only, ones.
     """
+    given = (p, t)
+    kept = _recent(p, t)
+    if kept is not None:
+        checked, topo = kept
+        if check and not checked[0]:
+            check_quad_mesh(p, t)
+            checked[0] = True
+        return topo
     if check:  # on the arrays as given: a cast first would truncate float cell indices
         check_quad_mesh(p, t)
     p = np.ascontiguousarray(p, dtype=np.float64)
@@ -326,7 +372,7 @@ def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTo
     n_strips, strips = _strips(face_edges, n_edges)
     arrays = (p, t, edges, face_edges, edge_faces, edge_local, boundary, strips)
     _frozen(*arrays)
-    return QuadTopology(
+    topo = QuadTopology(
         p=p,
         t=t,
         edges=edges,
@@ -338,3 +384,5 @@ def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTo
         strips=strips,
         n_strips=int(n_strips),
     )
+    _remember(*given, topo, check)
+    return topo

@@ -546,3 +546,33 @@ def test_far_from_the_origin_a_moved_boundary_point_is_still_caught():
     p[1, bottom[3]] -= 1e-6
     with pytest.raises(InvalidMeshError, match="total area"):
         validate_refinement((p, refined.mesh.t), reference=mesh)
+
+
+def test_topologies_of_recent_meshes_are_kept_for_the_same_frozen_arrays():
+    from fem_adapt.errors import InvalidMeshError
+    from fem_adapt.topology import quad_topology
+
+    mesh = grid(5, 4)
+    p, t = np.array(mesh.p), np.array(mesh.t)
+    first = quad_topology(p, t)
+    assert not p.flags.writeable and not t.flags.writeable  # the build froze them
+    assert quad_topology(p, t) is first and quad_topology(p, t, check=False) is first
+    # Other arrays with the same values, or the same ones made writable again: built anew.
+    assert quad_topology(p.copy(), t.copy()) is not first
+    x0 = float(p[0, 0])
+    p.setflags(write=True)
+    p[0, 0] -= 0.01
+    moved = quad_topology(p, t)
+    assert moved is not first and moved.p[0, 0] == x0 - 0.01
+    # Only the last two meshes are kept.
+    others = [(np.array(m.p), np.array(m.t)) for m in (grid(2, 2), grid(3, 2))]
+    for pair in others:
+        quad_topology(*pair)
+    assert quad_topology(p, t) is not moved
+    # A topology built unchecked is checked when a checked one is asked for.
+    extra_p = np.hstack([np.array(mesh.p), [[9.0], [9.0]]])  # an unused vertex
+    extra_t = np.array(mesh.t)
+    unchecked = quad_topology(extra_p, extra_t, check=False)
+    with pytest.raises(InvalidMeshError, match="used by no quad"):
+        quad_topology(extra_p, extra_t)
+    assert quad_topology(extra_p, extra_t, check=False) is unchecked
