@@ -72,7 +72,10 @@ def stable_step(mesh, split, history, previous=None, c: float = 1.0):
     t0 = time.perf_counter()
     topo = quad_topology(mesh.p, mesh.t, check=history is None)
     regions = getattr(previous, "regions", None)
-    problem = formulate_stable(topo, split, c=c, history=history, regions=regions)
+    # As stable_refiner does: the loop's own histories skip the geometry check.
+    problem = formulate_stable(
+        topo, split, c=c, history=history, regions=regions, check_history=history is None
+    )
     t1 = time.perf_counter()
     solution = solve_stable(problem)
     t2 = time.perf_counter()
