@@ -67,7 +67,7 @@ def stable_step(mesh, split, history, previous=None, c: float = 1.0):
     Returns the StableRefinedMesh, the transfer's candidate cells (the other faces
     of each face's y-region, as the loop passes them) and the stage times.
     """
-    from fem_adapt.stable import apply_stable, formulate_stable, solve_stable
+    from fem_adapt.stable import apply_stable, formulate_stable, solve_stable, warm_worker_for
 
     t0 = time.perf_counter()
     topo = quad_topology(mesh.p, mesh.t, check=history is None)
@@ -81,6 +81,7 @@ def stable_step(mesh, split, history, previous=None, c: float = 1.0):
     t2 = time.perf_counter()
     out = apply_stable(mesh, solution, history=history)
     t3 = time.perf_counter()
+    warm_worker_for(out.mesh.t.shape[1])  # as stable_refiner does (outside the times)
     candidates = region_candidates(getattr(previous, "regions", None), mesh.t.shape[1])
     return out, candidates, {"formulate": t1 - t0, "tjoin": t2 - t1, "apply": t3 - t2}
 
