@@ -68,7 +68,9 @@ def measure(name, k, mesh, split, history, regions, c, milp_limit, rows):
     # Only a round that hit the time limit runs once.
     for _ in range(2):
         t0 = time.perf_counter()
-        topo = quad_topology(mesh.p, mesh.t, check=history is None)
+        # Copies: quad_topology keeps the topology of the arrays it was given, and
+        # each round here is to build its own, as a round on a fresh mesh does.
+        topo = quad_topology(mesh.p.copy(), mesh.t.copy(), check=history is None)
         problem = formulate_stable(topo, select(topo), c=c, history=history, regions=regions)
         t1 = time.perf_counter()
         sol = solve_stable_tjoin(problem, time_limit=60.0)
@@ -77,7 +79,7 @@ def measure(name, k, mesh, split, history, regions, c, milp_limit, rows):
         t3 = time.perf_counter()
         # A simple round (Problem 6) of the same mesh and S, timed the same way.
         s0 = time.perf_counter()
-        topo_s = quad_topology(mesh.p, mesh.t, check=history is None)
+        topo_s = quad_topology(mesh.p.copy(), mesh.t.copy(), check=history is None)
         simple = solve(formulate(topo_s, select(topo_s), c=c), "tjoin")
         apply_refinement(mesh, simple, history=history)
         s1 = time.perf_counter()
