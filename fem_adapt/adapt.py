@@ -50,6 +50,7 @@ from .errors import (
     FemAdaptError,
     InvalidMeshError,
     InvalidProblemError,
+    _check_gap,
     _preview,
 )
 from .estimate import ESTIMATORS, Indicators
@@ -167,6 +168,7 @@ class AdaptOptions:
     y_faces: str = "square"
     refine: str = "stable"
     validate: bool = True
+    gap: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -329,7 +331,7 @@ def stable_refiner(
     the optimum) are :func:`~fem_adapt.stable.solve_stable`'s, per round; pass
     the step as ``adapt(..., refine=stable_refiner(c, gap=1e-3))``.
     """
-    from .errors import _check_gap, _check_time_limit
+    from .errors import _check_time_limit
     from .stable import refine_stable, warm_worker_for
 
     _check_time_limit(time_limit)
@@ -397,6 +399,7 @@ def adapt(
     mesh_format: str = "vtu",
     validate: bool = True,
     progress: bool | None = None,
+    gap: float = 0.0,
 ) -> AdaptResult:
     """Run the adaptive loop (module docstring) and return its history.
 
@@ -459,6 +462,10 @@ def adapt(
         Validate every refined mesh (:func:`fem_adapt.validate.validate_refinement`).
     progress : bool, optional
         tqdm progress bar; default: when stderr is a terminal.
+    gap : float
+        Relative optimality tolerance of the stable refinement step's search
+        (:func:`stable_refiner`; 0, the default: the optimum each round).
+        With ``refine="stable"`` (or its default) only.
 
     Returns
     -------
@@ -487,9 +494,15 @@ def adapt(
             raise InvalidProblemError(
                 "mesh_format='xdmf' needs h5py: pip install 'fem-adapt[xdmf]'"
             ) from None
+    gap = _check_gap(gap)
     if refine is None:
         refine = _default_refinement(uniform, y_faces)
-    refine_fn = _refiner(refine, c, y_faces, uniform)
+    if gap and refine != "stable":
+        raise InvalidProblemError(
+            f"gap={gap:g} is the stable refinement step's tolerance; with refine={refine!r} "
+            "pass it to that step (stable_refiner(c, gap=...))"
+        )
+    refine_fn = _refiner(refine, c, y_faces, uniform, gap)
     options = AdaptOptions(
         estimator=estimator if isinstance(estimator, str) else _name(estimator),
         marking="all" if uniform else marking,
@@ -501,6 +514,7 @@ def adapt(
         y_faces=y_faces,
         refine=refine if isinstance(refine, str) else _name(refine),
         validate=bool(validate),
+        gap=gap,
     )
     estimate_fn = _estimator(estimator)
     if marking not in MARKINGS:
@@ -967,7 +981,7 @@ def _default_refinement(uniform: bool, y_faces: str) -> str:
     return "simple" if uniform or y_faces != "square" else "stable"
 
 
-def _refiner(refine, c: float, y_faces: str, uniform: bool = False) -> Refiner:
+def _refiner(refine, c: float, y_faces: str, uniform: bool = False, gap: float = 0.0) -> Refiner:
     """The step for ``refine`` ("simple", "stable" or a callable; None resolved by
     the caller through :func:`_default_refinement`)."""
     if uniform and refine == "stable":
@@ -983,7 +997,7 @@ def _refiner(refine, c: float, y_faces: str, uniform: bool = False) -> Refiner:
                 f"y_faces={y_faces!r} applies to refine='simple'; the stable refinement puts "
                 "y-configurations into parametric squares only"
             )
-        return stable_refiner(c)
+        return stable_refiner(c, gap=gap)
     if callable(refine):
         return refine
     raise InvalidProblemError(f"refine must be 'simple', 'stable' or a callable, got {refine!r}")
@@ -1103,9 +1117,12 @@ def _json_value(v):
 
 
 def _options_json(options: AdaptOptions, problem) -> str:
+    fields = asdict(options)
+    if fields["gap"] == 0:
+        del fields["gap"]  # as the states written before the option was there say it
     return json.dumps(
         {
-            "options": asdict(options),
+            "options": fields,
             "problem": type(problem).__name__,
             "element": getattr(problem, "element", None),
         },
@@ -1121,7 +1138,9 @@ def _option_differences(saved: str, wanted: str) -> str:
         return f"saved {saved}, this run {wanted}"
 
     def flat(doc: dict) -> dict:
-        return {**doc.get("options", {}), **{k: v for k, v in doc.items() if k != "options"}}
+        # An option a state does not name has its default (it was written without it).
+        options = {**asdict(AdaptOptions()), **doc.get("options", {})}
+        return {**options, **{k: v for k, v in doc.items() if k != "options"}}
 
     flat_a, flat_b = flat(a), flat(b)
     keys = sorted(set(flat_a) | set(flat_b))

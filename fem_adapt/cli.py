@@ -17,7 +17,7 @@ Usage::
                                  [--theta T] [--marking {doerfler,maximum}]
                                  [--estimator {residual,kelly,zz}] [--isotropic]
                                  [--ratio R] [-c C] [--y-faces {square,all}]
-                                 [--stable | --simple] [--resume] [--no-meshes]
+                                 [--stable | --simple] [--gap G] [--resume] [--no-meshes]
                                  [--mesh-format {vtu,xdmf}] [-v | --quiet]
     fem-adapt --version
 
@@ -403,6 +403,14 @@ def _add_run(sub, common) -> None:
         action="store_const",
         const="simple",
         help="simple refinement (paper Problem 6, y-configurations in parametric squares)",
+    )
+    run.add_argument(
+        "--gap",
+        type=_relative_gap,
+        default=0.0,
+        metavar="G",
+        help="relative optimality tolerance of the stable refinement's search, per round "
+        "(default 0: the optimum); part of the options a --resume must match",
     )
     run.add_argument(
         "--resume", action="store_true", help="continue from the last complete round in DIR"
@@ -927,6 +935,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 ("-c", args.c),
                 ("--y-faces", args.y_faces),
                 ("--isotropic", args.isotropic or None),
+                ("--gap", args.gap or None),
             )
             if value is not None
         ]
@@ -934,6 +943,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
             raise _UsageError(
                 f"--uniform marks and splits every edge, so {', '.join(given)} would do nothing"
             )
+    if args.gap and args.refine == "simple":
+        raise _UsageError(
+            "--gap is the stable refinement's tolerance; --simple solves each round exactly "
+            "in one T-join"
+        )
     for name, default in RUN_DEFAULTS.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
@@ -982,6 +996,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         write_meshes=not args.no_meshes,
         mesh_format=args.mesh_format,
         progress=None if not args.quiet else False,
+        gap=args.gap,
     )
     mode = "uniform" if args.uniform else f"adaptive, {args.refine or 'stable'}"
     title = f"{case.name}, {args.element}, {mode}"

@@ -860,3 +860,31 @@ def test_resume_steps_back_over_a_damaged_last_round(case, tmp_path, caplog, dam
     with pytest.raises(AdaptError, match="cannot read any saved round") as info:
         adapt(case.problem, case.mesh, rounds=7, out=tmp_path, resume=True)
     assert info.value.stage == "resume" and info.value.round > 0
+
+
+def test_the_loop_takes_the_stable_steps_gap(case, tmp_path):
+    from fem_adapt.adapt import AdaptOptions, _options_json
+
+    result = adapt(case.problem, case.mesh, rounds=3, out=tmp_path, gap=0.05)
+    options = json.loads((tmp_path / "history.json").read_text())["options"]
+    assert options["gap"] == 0.05 and options["refine"] == "stable"
+    assert all(r["splits"] is None or r["splits"] > 0 for r in result.rows)
+    with pytest.raises(AdaptError, match="gap: saved 0.05, this run 0.0$"):
+        adapt(case.problem, case.mesh, rounds=4, out=tmp_path, resume=True)
+    assert len(adapt(case.problem, case.mesh, rounds=4, out=tmp_path, resume=True, gap=0.05).rows)
+    # Without a gap the saved options read as before the option existed: old runs resume.
+    assert "gap" not in json.loads(_options_json(AdaptOptions(), case.problem))["options"]
+    with pytest.raises(InvalidProblemError, match="stable refinement step's tolerance"):
+        adapt(case.problem, case.mesh, rounds=2, refine="simple", gap=0.01)
+    with pytest.raises(InvalidProblemError, match="gap must be a relative tolerance"):
+        adapt(case.problem, case.mesh, rounds=2, gap=1.5)
+
+
+def test_cli_run_gap(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "lshape", "--out", str(out), "--rounds", "3", "--gap", "0.02"]) == 0
+    assert json.loads((out / "history.json").read_text())["options"]["gap"] == 0.02
+    assert main(["run", "lshape", "--out", str(out), "--simple", "--gap", "0.02"]) == 2
+    assert "--gap is the stable refinement's tolerance" in capsys.readouterr().err
+    assert main(["run", "lshape", "--out", str(out), "--uniform", "--gap", "0.02"]) == 2
+    assert "--gap would do nothing" in capsys.readouterr().err
