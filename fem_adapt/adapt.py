@@ -351,7 +351,8 @@ def stable_refiner(
             time_limit=time_limit,
             topology=topo,
             gap=gap,
-            check_history=history is None,  # the loop's own history, validated
+            # The loop's own history: the last round made it, or a resume checked it.
+            check_history=history is None,
         )
         if method in ("auto", "tjoin"):
             # The next round refines this mesh: a worker it will use starts now.

@@ -469,8 +469,9 @@ def formulate_stable(
     check_history : bool
         Check that ``history`` describes this mesh's geometry (its parametric
         corners, mapped through their origin quads, land on the faces' corners).
-        The adaptive loop turns it off for the histories it made itself (and
-        validated); the face count and the regions are always checked.
+        The adaptive loop turns it off for the histories it made itself (the
+        previous round's ``apply_stable``, or a saved state it checked when it
+        loaded it); the face count and the regions are always checked.
 
     Raises
     ------
