@@ -2595,7 +2595,9 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
 def quad_topology_unchecked(p, t):
     from .topology import quad_topology
 
-    return quad_topology(p, t, check=False)
+    # A scratch mesh (the opened regions' grids): not kept, so that the loop's
+    # meshes stay kept (quad_topology keeps two).
+    return quad_topology(p, t, check=False, keep=False)
 
 
 def refine_stable(

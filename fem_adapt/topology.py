@@ -269,8 +269,9 @@ def _recent(p, t) -> tuple[list, QuadTopology] | None:
         return None
     if p.flags.writeable or t.flags.writeable:
         return None
-    for p_ref, t_ref, checked, topo in _RECENT:
+    for i, (p_ref, t_ref, checked, topo) in enumerate(_RECENT):
         if p_ref() is p and t_ref() is t:
+            _RECENT.append(_RECENT.pop(i))  # the most recently used is kept longest
             return checked, topo
     return None
 
@@ -285,7 +286,9 @@ def _remember(p, t, topo: QuadTopology, checked: bool) -> None:
     del _RECENT[:-_RECENT_SIZE]
 
 
-def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTopology:
+def quad_topology(
+    p: np.ndarray, t: np.ndarray, *, check: bool = True, keep: bool = True
+) -> QuadTopology:
     """Build the topology of a quad mesh.
 
     Parameters
@@ -294,6 +297,10 @@ def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTo
     t : (4, M) int array
     check : bool
         Run :func:`check_quad_mesh` first (shapes, ranges, orientation).
+    keep : bool
+        Keep the topology for these arrays (below); False for a mesh that is
+        not used again (a template's scratch mesh), so that it does not push
+        another one out.
 
     Raises
     ------
@@ -384,5 +391,6 @@ def quad_topology(p: np.ndarray, t: np.ndarray, *, check: bool = True) -> QuadTo
         strips=strips,
         n_strips=int(n_strips),
     )
-    _remember(*given, topo, check)
+    if keep:
+        _remember(*given, topo, check)
     return topo

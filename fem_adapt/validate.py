@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InvalidMeshError, _preview
-from .topology import QuadTopology, check_quad_mesh, corner_cross_products, quad_topology
+from .topology import QuadTopology, corner_cross_products, quad_topology
 
 __all__ = ["MeshReport", "aspect_ratios", "mesh_report", "validate_refinement"]
 
@@ -475,8 +475,9 @@ def validate_refinement(
         At the first failed check, naming the cells, edges or vertices involved.
     """
     p, t = _arrays(refined)
-    check_quad_mesh(p, t)
-    topo = quad_topology(p, t, check=False)
+    # check_quad_mesh, then the topology, kept as checked: the next round's
+    # validation, with this mesh as its reference, takes it as it is.
+    topo = quad_topology(p, t)
     # check_quad_mesh accepts four equal-signed Jacobians per cell; confirm the
     # sign is the mesh's (it is, unless the orientation test above changes).
     cross = corner_cross_products(topo.p, topo.t) * topo.orientation

@@ -576,3 +576,26 @@ def test_topologies_of_recent_meshes_are_kept_for_the_same_frozen_arrays():
     with pytest.raises(InvalidMeshError, match="used by no quad"):
         quad_topology(extra_p, extra_t)
     assert quad_topology(extra_p, extra_t, check=False) is unchecked
+
+
+def test_the_loop_builds_each_meshs_topology_once(monkeypatch):
+    """Refinement, validation as output, next refinement, validation as reference:
+    one build per mesh (the stable templates' scratch grid is not kept)."""
+    import fem_adapt.topology as topology
+    from cases.lshape import make_case
+    from fem_adapt.adapt import adapt
+
+    built = []
+    strips = topology._strips
+
+    def counting(face_edges, n_edges):
+        built.append(face_edges.shape[1])
+        return strips(face_edges, n_edges)
+
+    monkeypatch.setattr(topology, "_strips", counting)
+    case = make_case("Q1")
+    result = adapt(case.problem, case.mesh, rounds=5)
+    sizes = [r["elements"] for r in result.rows]
+    # Every mesh solved once its topology is built, and the last refined one (not solved).
+    kept = [n for n in built if n in sizes or n == result.rows[-1]["refined_elements"]]
+    assert sorted(kept) == sorted(set(kept)) and set(sizes) <= set(kept)
