@@ -329,7 +329,10 @@ def stable_refiner(
     :class:`~fem_adapt.stable.StableRefinedMesh` (the loop's ``previous``).
     ``method``, ``time_limit`` and ``gap`` (relative optimality tolerance, 0:
     the optimum) are :func:`~fem_adapt.stable.solve_stable`'s, per round; pass
-    the step as ``adapt(..., refine=stable_refiner(c, gap=1e-3))``.
+    the step as ``adapt(..., refine=stable_refiner(c, gap=1e-3))``. The step
+    trusts the history it is given (the loop's own: the previous round's
+    templates made it, or a resume checked it) and skips its geometry check;
+    outside the loop, call :func:`~fem_adapt.stable.refine_stable`.
     """
     from .errors import _check_time_limit
     from .stable import refine_stable, warm_worker_for
