@@ -257,6 +257,8 @@ def test_parallel_auto_needs_a_large_graph_and_two_cores(monkeypatch):
     _, _, problem = _two_fronts(10, 0.3, 1.5)
     monkeypatch.setattr(tjoin, "_LARGE_COMPONENT", 20)
     monkeypatch.setattr(tjoin, "_REMOTE_COMPONENT", 20)
+    # Two cores, whatever this machine's count or CPU quota.
+    monkeypatch.setattr(stable, "cpu_count", lambda: 2)
     assert solve_stable_tjoin(problem).info["remote"] == 0  # under _PARALLEL_NODES
     monkeypatch.setattr(stable, "_PARALLEL_NODES", 10)
     assert solve_stable_tjoin(problem).info["remote"] >= 1
@@ -274,6 +276,7 @@ def test_the_loop_starts_the_worker_a_round_ahead(monkeypatch):
 
     fresh = MatchingWorker()
     monkeypatch.setattr(matchworker, "_SHARED", fresh)
+    monkeypatch.setattr(stable, "cpu_count", lambda: 2)  # whatever this machine's quota
     from fem_adapt import quad_topology
 
     mesh = grid(6, 6)
