@@ -879,16 +879,13 @@ def _check_input_mesh(mesh, what: str) -> None:
 
 def _check_saved_history(mesh, history) -> None:
     """Refuse a saved history that does not map onto its mesh's corners."""
-    from types import SimpleNamespace
-
     from .stable import HISTORY_RTOL, _history_mismatch
 
     if history.n_faces != mesh.t.shape[1]:
         raise InvalidMeshError(
             f"the saved history describes {history.n_faces} cells, its mesh has {mesh.t.shape[1]}"
         )
-    cells = SimpleNamespace(p=mesh.p, t=mesh.t, n_faces=mesh.t.shape[1])
-    far, worst = _history_mismatch(cells, history, rtol=HISTORY_RTOL)
+    far, worst = _history_mismatch(mesh.p, mesh.t, history, rtol=HISTORY_RTOL)
     if far.size:
         raise InvalidMeshError(
             f"the saved history does not describe its mesh: cells {_preview(far)} map to "

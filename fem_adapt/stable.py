@@ -303,21 +303,21 @@ cache (0.14 to 0.19 s at 5e5 faces, against 0.2 to 0.32 s in one pass)."""
 HISTORY_RTOL = 1e-6
 
 
-def _history_mismatch(topo, history, rtol: float = 0.5) -> tuple[np.ndarray, float]:
+def _history_mismatch(p, t, history, rtol: float = 0.5) -> tuple[np.ndarray, float]:
     """Faces whose parametric corners, mapped through their origin quads, land more
     than ``rtol`` times the face's radius from their own corners, and the largest
     distance (NaN where a value is not finite).
 
     They land on them up to round-off (4e-13 of the radius measured over five
     mixed rounds); a history of another mesh with as many faces lands elsewhere.
-    ``topo`` needs ``p``, ``t`` and ``n_faces`` only.
+    ``p`` (2, N) and ``t`` (4, M) are the mesh's points and cells.
     """
     from .templates import _bilinear
 
     far, worst = [], 0.0
-    for lo in range(0, topo.n_faces, _CHECK_CHUNK):
+    for lo in range(0, t.shape[1], _CHECK_CHUNK):
         part = slice(lo, lo + _CHECK_CHUNK)
-        corners = topo.p[:, topo.t[:, part]]  # (2, 4, block)
+        corners = p[:, t[:, part]]  # (2, 4, block)
         off = _bilinear(history.origin_corners[:, :, part], *history.param[:, :, part])
         off -= corners
         off = np.abs(off, out=off).max(axis=(0, 1))
@@ -351,18 +351,19 @@ def _check_state(topo: QuadTopology, history, regions: YRegions, geometry: bool 
             raise InvalidProblemError(
                 f"history describes {n} faces, the mesh has {m}: it belongs to another mesh"
             )
-        far, worst = _history_mismatch(topo, history) if geometry else ((), 0.0)
-        if len(far) and np.isnan(worst):
-            raise InvalidProblemError(
-                f"history is not finite: the parametric or origin corners of faces "
-                f"{_preview(far)} hold NaN or infinity"
-            )
-        if len(far):
-            raise InvalidProblemError(
-                f"history does not describe this mesh: the parametric corners of faces "
-                f"{_preview(far)} map to points up to {worst:.3g} away from their "
-                "corners (it belongs to another mesh with as many faces)"
-            )
+        if geometry:
+            far, worst = _history_mismatch(topo.p, topo.t, history)
+            if far.size and np.isnan(worst):
+                raise InvalidProblemError(
+                    f"history is not finite: the parametric or origin corners of faces "
+                    f"{_preview(far)} hold NaN or infinity"
+                )
+            if far.size:
+                raise InvalidProblemError(
+                    f"history does not describe this mesh: the parametric corners of faces "
+                    f"{_preview(far)} map to points up to {worst:.3g} away from their "
+                    "corners (it belongs to another mesh with as many faces)"
+                )
     if not isinstance(regions, YRegions):
         raise InvalidProblemError(f"regions must be YRegions, got {type(regions).__name__}")
     r = regions.n_regions

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from types import SimpleNamespace
 
 import meshio
 import numpy as np
@@ -135,8 +134,7 @@ def _read_state(path: Path, mesh, required: bool):
     # A saved history maps onto its mesh to round-off (4e-13 of a face's radius
     # over five mixed rounds); a looser test let edited corners through, and the
     # output check, which trusts the history, then agreed with them.
-    cells = SimpleNamespace(p=mesh.p, t=mesh.t, n_faces=m)
-    far, worst = _history_mismatch(cells, history, rtol=HISTORY_RTOL)
+    far, worst = _history_mismatch(mesh.p, mesh.t, history, rtol=HISTORY_RTOL)
     if far.size:
         raise MeshReadError(
             f"{path}: the refinement history does not describe this mesh: cell data 'param' "

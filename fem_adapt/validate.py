@@ -385,7 +385,7 @@ def _check_history(history, ref_topo: QuadTopology | None) -> None:
             f"history describes {n} cells, the reference mesh has {ref_topo.n_faces}: pass "
             "the history the reference mesh was refined with (not the output's)"
         )
-    far, worst = _history_mismatch(ref_topo, history, rtol=HISTORY_RTOL)
+    far, worst = _history_mismatch(ref_topo.p, ref_topo.t, history, rtol=HISTORY_RTOL)
     if far.size:
         raise InvalidMeshError(
             f"history does not describe the reference mesh: cells {_preview(far)} map to "
