@@ -29,11 +29,17 @@ def _preview(values: Sequence[int] | np.ndarray, limit: int = 8) -> str:
     return f"[{head}{more}]"
 
 
+def _real(value):
+    """``value`` (a 0-d array too) if it is a real number and no bool, else None."""
+    value = value.item() if getattr(value, "shape", None) == () else value
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (Real, np.number)):
+        return None
+    return value
+
+
 def _check_time_limit(time_limit) -> float:
     """``time_limit`` as a positive float (a 0-d array too); InvalidProblemError otherwise."""
-    limit = time_limit.item() if getattr(time_limit, "shape", None) == () else time_limit
-    if isinstance(limit, (bool, np.bool_)) or not isinstance(limit, (Real, np.number)):
-        limit = None
+    limit = _real(time_limit)
     if limit is None or not limit > 0:
         raise InvalidProblemError(f"time_limit must be a positive number, got {time_limit!r}")
     return float(limit)
@@ -42,9 +48,7 @@ def _check_time_limit(time_limit) -> float:
 def _check_gap(gap) -> float:
     """``gap`` (a relative optimality tolerance) as a float in [0, 1); InvalidProblemError
     otherwise."""
-    value = gap.item() if getattr(gap, "shape", None) == () else gap
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (Real, np.number)):
-        value = None
+    value = _real(gap)
     if value is None or not 0 <= value < 1:
         raise InvalidProblemError(
             f"gap must be a relative tolerance in [0, 1) (0: prove the optimum), got {gap!r}"

@@ -77,6 +77,20 @@ class RowBuilder:
         return LinearConstraint(a, np.concatenate(self.lo), np.concatenate(self.hi))
 
 
+def _highs_outcome(res, gap: float) -> tuple[bool, float]:
+    """Whether a HiGHS result ``res`` (scipy's ``milp``) is proved optimal, and its bound.
+
+    With a gap tolerance HiGHS says "optimal" for "within it": proved only where
+    the dual bound meets the objective. Without a reported bound, a proved
+    optimum bounds itself and anything else has none.
+    """
+    bound = getattr(res, "mip_dual_bound", None)
+    optimal = res.status == 0 and (gap == 0 or (bound is not None and bound >= res.fun - 1e-9))
+    if bound is None or not np.isfinite(bound):
+        bound = res.fun if res.status == 0 and gap == 0 else -np.inf
+    return optimal, float(bound)
+
+
 def solve_milp(
     problem: RefinementProblem, *, time_limit: float = 60.0, mip_rel_gap: float = 0.0
 ) -> RefinementSolution:
@@ -144,14 +158,7 @@ def solve_milp(
             f"{res.message})"
         )
     split = res.x[:n_e] > 0.5
-    bound = getattr(res, "mip_dual_bound", None)
-    # With a gap tolerance, HiGHS's "optimal" means within it: proved only where
-    # the bound meets the objective.
-    optimal = res.status == 0 and (
-        mip_rel_gap == 0 or (bound is not None and bound >= res.fun - 1e-9)
-    )
-    if bound is None or not np.isfinite(bound):
-        bound = res.fun if res.status == 0 and mip_rel_gap == 0 else -np.inf
+    optimal, bound = _highs_outcome(res, mip_rel_gap)
     return make_solution(
         problem,
         split,

@@ -63,7 +63,7 @@ from .formulation import (
     snap_noise,
 )
 from .matchworker import cpu_count, flush_shared_worker, shared_worker
-from .milp import RowBuilder
+from .milp import RowBuilder, _highs_outcome
 from .solution import relative_gap, solution_summary
 from .stripgraph import TURN, StripGraph, flip_parity
 from .tjoin import (
@@ -773,11 +773,7 @@ def solve_stable_milp(
     if res.x is None:
         raise SolverError(f"HiGHS found no stable refinement within {time_limit} s")
     xv = res.x > 0.5
-    bound = getattr(res, "mip_dual_bound", None)
-    # Within a gap tolerance HiGHS says "optimal": proved only where the bound meets.
-    optimal = res.status == 0 and (gap == 0 or (bound is not None and bound >= res.fun - 1e-9))
-    if bound is None or not np.isfinite(bound):
-        bound = res.fun if res.status == 0 and gap == 0 else -np.inf
+    optimal, bound = _highs_outcome(res, gap)
     return _make(
         problem,
         xv[:e_n].copy(),
