@@ -93,11 +93,16 @@ def _cgroup_cpus(root: str = _CGROUP, membership: str = "/proc/self/cgroup") -> 
     for line in (read(membership) or "").splitlines():
         if line.startswith("0::"):
             own = line[3:].strip("/")
-    # The process's own cgroup first, then the root (a container's view of its own).
+    # The process's own cgroup and the root (a container's view of its own): the
+    # tighter limit holds, as a parent's quota caps its children's.
+    quotas = []
     for folder in dict.fromkeys([os.path.join(root, own), root]):
         fields = (read(os.path.join(folder, "cpu.max")) or "").split()
         if len(fields) == 2 and fields[0] != "max":
-            return ratio(*fields)
+            quotas.append(ratio(*fields))
+    quotas = [q for q in quotas if q is not None]
+    if quotas:
+        return min(quotas)
     quota = read(os.path.join(root, "cpu", "cpu.cfs_quota_us"))
     period = read(os.path.join(root, "cpu", "cpu.cfs_period_us"))
     return None if quota is None or period is None else ratio(quota, period)

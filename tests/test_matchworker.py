@@ -350,7 +350,9 @@ def test_an_interrupt_after_the_send_gives_the_worker_up(monkeypatch):
     [
         ({"cpu.max": "150000 100000"}, 1.5),  # cgroup v2 at the root (a container)
         ({"cpu.max": "max 100000"}, None),
-        ({"job/cpu.max": "50000 100000", "cpu.max": "max 100000"}, 0.5),  # its own first
+        ({"job/cpu.max": "50000 100000", "cpu.max": "max 100000"}, 0.5),  # its own
+        ({"job/cpu.max": "50000 100000", "cpu.max": "300000 100000"}, 0.5),  # the tighter
+        ({"job/cpu.max": "300000 100000", "cpu.max": "50000 100000"}, 0.5),
         ({"cpu/cpu.cfs_quota_us": "200000", "cpu/cpu.cfs_period_us": "100000"}, 2.0),  # v1
         ({"cpu/cpu.cfs_quota_us": "-1", "cpu/cpu.cfs_period_us": "100000"}, None),
         ({"cpu.max": "garbage"}, None),
