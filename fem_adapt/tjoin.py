@@ -141,6 +141,44 @@ def _metric(g: StripGraph, weight: np.ndarray | None = None, symmetric: bool = F
     return coo_matrix((w, (u, v)), shape=(g.n_nodes, g.n_nodes)).tocsr()
 
 
+#: Passes of :func:`_ball_exceeds` at most (each one over all the edges).
+_BALL_PASSES = 4
+
+
+def _ball_exceeds(g: StripGraph, odd: np.ndarray, radius: float, limit: float) -> bool:
+    """Whether the ball of ``radius`` around the nodes ``odd`` (``g``'s weights,
+    without its boundary node) surely holds more than ``limit`` nodes.
+
+    Grows a part of that ball breadth first, a pass over the edges per step,
+    along edges of weight at most 1 only and counting each as 1 (so a node
+    reached in ``d <= radius`` steps is within ``radius``), for at most
+    ``_BALL_PASSES`` steps. True only when that part already holds more than
+    ``limit`` nodes; False says nothing. A dense T on an adaptive round (5% of
+    a 2.9e5-quad round's nodes are odd) fills a too dense ball in a step or
+    two, for a few ms instead of the 0.1 s of the ball's CSR and Dijkstra.
+    """
+    inside = np.zeros(g.n_nodes, dtype=bool)
+    inside[odd] = True
+    inside[g.boundary_node] = False
+    count = int(np.count_nonzero(inside))
+    if count > limit:
+        return True
+    short = (g.weight <= 1.0) & (g.v != g.boundary_node)
+    u, v = g.u[short], g.v[short]
+    for _ in range(min(int(np.floor(radius)), _BALL_PASSES)):
+        reach_v = inside[u]
+        reach_u = inside[v]
+        inside[v[reach_v]] = True
+        inside[u[reach_u]] = True
+        grown = int(np.count_nonzero(inside))
+        if grown > limit:
+            return True
+        if grown == count:
+            return False
+        count = grown
+    return False
+
+
 def _edge_degrees(n: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.bincount(u, minlength=n) + np.bincount(v, minlength=n)
 
@@ -526,6 +564,8 @@ def min_tjoin(
     # A pair joined through a y costs about c plus a few splits while escaping
     # costs the radius twice, so about c / 2 certifies typical instances at once.
     r = radius if radius is not None else 4.0 + 0.5 * max_weight
+    if localize and not whole and _ball_exceeds(g, odd, r, dense * g.n_nodes):
+        raise WholeGraph
     if reduce and localize and not whole:
         # Reducing cost more than the whole search on small adaptive rounds, whose
         # balls are too dense anyway. The ball of the graph as it is holds a

@@ -442,6 +442,115 @@ def test_min_tjoin_whole_false_signals_before_reducing(monkeypatch):
         min_tjoin(dense, whole=False)
 
 
+@settings(max_examples=150, deadline=None)
+@given(
+    n=st.integers(2, 40),
+    data=st.data(),
+    radius=st.floats(0.0, 6.0),
+    limit=st.floats(0.0, 40.0),
+)
+def test_ball_exceeds_only_where_the_ball_does(n, data, radius, limit):
+    """``_ball_exceeds`` may only say True where the Dijkstra ball of ``radius``
+    around T (the boundary node left out) holds more than ``limit`` nodes."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from fem_adapt.stripgraph import StripGraph
+    from fem_adapt.tjoin import _ball_exceeds, _metric
+
+    k = data.draw(st.integers(0, 3 * n))
+    ends = st.integers(0, n - 2)  # node n - 1 is the boundary node
+    u = np.array(data.draw(st.lists(ends, min_size=k, max_size=k)), dtype=np.int64)
+    v = np.array(data.draw(st.lists(st.integers(0, n - 1), min_size=k, max_size=k)), dtype=np.int64)
+    keep = u != v
+    u, v = u[keep], v[keep]
+    weights = st.sampled_from([0.25, 0.5, 1.0, 2.0, 3.0, np.inf])
+    w = np.array(data.draw(st.lists(weights, min_size=u.size, max_size=u.size)), dtype=float)
+    odd = np.zeros(n, dtype=bool)
+    odd[data.draw(st.lists(ends, max_size=n))] = True
+    g = StripGraph(
+        n_nodes=n,
+        u=u,
+        v=v,
+        weight=w,
+        label=np.arange(u.size),
+        face=np.arange(u.size),
+        odd=odd,
+        node_face=np.arange(n),
+    )
+    seeds = np.flatnonzero(odd)
+    if _ball_exceeds(g, seeds, radius, limit):
+        dist = dijkstra(_metric(g), directed=False, indices=seeds, limit=radius, min_only=True)
+        inside = np.isfinite(dist)
+        inside[n - 1] = False
+        assert np.count_nonzero(inside) > limit
+
+
+@pytest.mark.parametrize(
+    "weight, radius, expected",
+    [(1.0, 1.0, True), (0.5, 1.0, True), (3.0, 1.0, False), (3.0, 3.5, False), (1.0, 0.9, False)],
+)
+def test_ball_exceeds_steps_along_short_edges_within_the_radius(weight, radius, expected):
+    """A path 0 - 1 - 2 (node 3 the boundary node), T = {0}, more than 1 node
+    asked for: only an edge of weight <= 1 is a step, and only within the radius."""
+    from fem_adapt.stripgraph import StripGraph
+    from fem_adapt.tjoin import _ball_exceeds
+
+    g = StripGraph(
+        n_nodes=4,
+        u=np.array([0, 1, 2]),
+        v=np.array([1, 2, 3]),
+        weight=np.array([weight, weight, 1.0]),
+        label=np.arange(3),
+        face=np.arange(3),
+        odd=np.array([True, False, False, False]),
+        node_face=np.arange(4),
+    )
+    assert _ball_exceeds(g, np.array([0]), radius, 1.0) is expected
+
+
+def test_ball_exceeds_does_not_step_through_the_boundary_node():
+    """Nodes 0 and 1 both meet the boundary node 2 only: T = {0} reaches nothing."""
+    from fem_adapt.stripgraph import StripGraph
+    from fem_adapt.tjoin import _ball_exceeds
+
+    g = StripGraph(
+        n_nodes=3,
+        u=np.array([0, 1]),
+        v=np.array([2, 2]),
+        weight=np.ones(2),
+        label=np.arange(2),
+        face=np.arange(2),
+        odd=np.array([True, False, False]),
+        node_face=np.arange(3),
+    )
+    assert not _ball_exceeds(g, np.array([0]), 4.0, 1.0)
+    assert _ball_exceeds(g, np.array([0, 1]), 4.0, 1.0)
+
+
+def test_dense_t_signals_without_the_balls_dijkstra(monkeypatch):
+    """A T whose ball is surely too dense raises WholeGraph before the ball's
+    CSR and Dijkstra (0.16 s on a 7.9e5-quad stable round's graph), and the
+    cheap check finds it so."""
+    import fem_adapt.tjoin as tjoin_module
+    from fem_adapt.stripgraph import strip_graph
+    from fem_adapt.tjoin import WholeGraph, _ball_exceeds, min_tjoin
+
+    m = grid(40, 40)
+    topo = quad_topology(m.p, m.t)
+    g = strip_graph(formulate(topo, np.random.default_rng(5).random(topo.n_edges) < 0.02, c=1.0))
+    odd = np.flatnonzero(g.odd)
+    assert odd.size < 0.05 * g.n_nodes  # T alone is not too dense; its ball is
+    assert _ball_exceeds(g, odd, 4.5, 0.12 * g.n_nodes)
+    assert not _ball_exceeds(g, odd, 0.5, 0.12 * g.n_nodes)  # no step within 0.5
+
+    def no_metric(*args, **kwargs):
+        raise AssertionError("built the ball's CSR for a T surely too dense")
+
+    monkeypatch.setattr(tjoin_module, "_metric", no_metric)
+    with pytest.raises(WholeGraph):
+        min_tjoin(g, whole=False)
+
+
 def test_bad_arguments_get_typed_errors_naming_them(tmp_path):
     """Each had escaped as a raw ValueError, TypeError, AttributeError or IndexError."""
     from skfem import Basis, ElementQuad1
