@@ -181,6 +181,34 @@ def test_independent_blocks_are_searched_apart_and_agree_with_the_milp_and_the_j
     )
 
 
+def test_blocks_from_the_matchings_cache_equal_blocks_computed_afresh(monkeypatch):
+    """``_blocks`` takes the strip graph's components from the search's
+    matching cache when there is one: the same blocks as its own components."""
+    import fem_adapt.stable as stable
+
+    _, _, problem = _two_fronts(10, 0.3, 1.5)
+    labels = []
+    blocks = stable._blocks
+
+    def both(search):
+        cached = blocks(search).copy()
+        session, search.session = search.session, None
+        search._block_label = None
+        fresh = blocks(search).copy()
+        search.session = session
+        labels.append((session is not None, cached, fresh))
+        return fresh
+
+    monkeypatch.setattr(stable, "_blocks", both)
+    solve_stable_tjoin(problem, split_blocks=True)
+    assert any(had_cache for had_cache, _, _ in labels)
+    for _, cached, fresh in labels:
+        # The same partition of the regions (labels may be numbered otherwise).
+        pairs = np.unique(np.stack([cached, fresh]), axis=1)
+        assert np.unique(pairs[0]).size == np.unique(pairs[1]).size == pairs.shape[1]
+        assert np.unique(fresh).size >= 2
+
+
 def test_block_search_equals_the_joint_search_on_varied_fronts():
     """Other radii, penalties and offsets between the two grids' fronts (both
     searches are exact, and the joint one is checked against the MIP above)."""
