@@ -963,6 +963,21 @@ class TJoinSession:
         return used ^ neg
 
 
+def _counting_order(key: np.ndarray, n_keys: int) -> np.ndarray:
+    """``np.argsort(key, kind="stable")`` for integers ``0 <= key < n_keys``.
+
+    A counting sort: building a CSR matrix with ``key`` as rows and positions
+    as columns puts each row's columns in their order, in O(len + n_keys)
+    (numpy's stable sort of int64 is a merge sort: the two orders of a
+    7.9e5-quad stable round's cache, 1.9e6 nodes and 2e6 edges, took 70 ms
+    that way and take 30 ms this way).
+    """
+    m = key.size
+    ones = np.ones(m, dtype=np.int8)
+    rows = csr_matrix((ones, (key, np.arange(m))), shape=(n_keys, m))
+    return rows.indices.astype(np.int64, copy=False)
+
+
 def _segments(bounds: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions ``bounds[i]:bounds[i + 1]`` for every ``i`` in ``ids``, concatenated,
     and where each segment starts in the result (for ``reduceat``: ``ids`` non-empty)."""
@@ -1039,9 +1054,9 @@ class TJoinCache:
         self.edge_comp = self.comp[g.u]  # ``u`` is never the boundary node
         # Nodes and edges grouped by component, for gathering a few components
         # without passes over the whole graph.
-        self._node_order = np.argsort(self.comp, kind="stable")
+        self._node_order = _counting_order(self.comp, self.n_comp)
         self._node_start = np.concatenate([[0], np.cumsum(self.size)])
-        self._edge_order = np.argsort(self.edge_comp, kind="stable")
+        self._edge_order = _counting_order(self.edge_comp, self.n_comp)
         self._edge_start = np.concatenate(
             [[0], np.cumsum(np.bincount(self.edge_comp, minlength=self.n_comp))]
         )

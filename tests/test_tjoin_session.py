@@ -291,3 +291,16 @@ def test_cache_splits_the_small_components_sessions_by_their_weight_sum(monkeypa
             float(weight[fresh_tjoin(g, weight, odd)].sum())
         )
     assert len(cache._small) > 1
+
+
+@settings(max_examples=200, deadline=None)
+@given(n_keys=st.integers(1, 50), data=st.data())
+def test_counting_order_is_numpys_stable_argsort(n_keys, data):
+    """The cache's counting sort of component labels gives numpy's stable order
+    (ties in their first order), for any labels, repeats and empty ones included."""
+    from fem_adapt.tjoin import _counting_order
+
+    key = np.array(data.draw(st.lists(st.integers(0, n_keys - 1), max_size=300)), dtype=np.int64)
+    order = _counting_order(key, n_keys)
+    assert order.dtype == np.int64
+    assert np.array_equal(order, np.argsort(key, kind="stable"))
