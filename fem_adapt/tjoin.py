@@ -143,6 +143,8 @@ def _metric(g: StripGraph, weight: np.ndarray | None = None, symmetric: bool = F
 
 #: Passes of :func:`_ball_exceeds` at most (each one over all the edges).
 _BALL_PASSES = 4
+#: :func:`_ball_exceeds` tries only a T with at least ``1 / _BALL_GROWTH`` of the limit.
+_BALL_GROWTH = 16
 
 
 def _ball_exceeds(g: StripGraph, odd: np.ndarray, radius: float, limit: float) -> bool:
@@ -163,6 +165,12 @@ def _ball_exceeds(g: StripGraph, odd: np.ndarray, radius: float, limit: float) -
     count = int(np.count_nonzero(inside))
     if count > limit:
         return True
+    if count * _BALL_GROWTH < limit:
+        # A sparse T would take every pass to learn nothing (0.08 s on a 1e6-quad
+        # segment round); a dense one (4 to 5% of an adaptive round's nodes
+        # against a limit of 5 to 12%) fills the limit in a step or two. False
+        # is always safe: the caller's own ball decides.
+        return False
     short = (g.weight <= 1.0) & (g.v != g.boundary_node)
     u, v = g.u[short], g.v[short]
     for _ in range(min(int(np.floor(radius)), _BALL_PASSES)):
