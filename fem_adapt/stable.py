@@ -69,6 +69,7 @@ from .stripgraph import TURN, StripGraph, flip_parity
 from .tjoin import (
     TJoinCache,
     WholeGraph,
+    _inner_components,
     _integer_scale,
     _simple_fraction,
     _Unmatchable,
@@ -1603,19 +1604,9 @@ def _blocks(search: _Search) -> np.ndarray:
     if search._block_label is not None:
         return search._block_label
     g, r = search.g, search.problem.n_regions
-    if search.session is not None:
-        # The matchings' cache has the components already (its graph is this one
-        # without the loops, which join no two nodes): 0.14 s on a 7.9e5-quad round.
-        comp = search.session.comp
-    else:
-        inner = (g.u != g.boundary_node) & (g.v != g.boundary_node)
-        n = g.n_nodes
-        _, comp = connected_components(
-            coo_matrix(
-                (np.ones(int(inner.sum()), dtype=np.int8), (g.u[inner], g.v[inner])), (n, n)
-            ),
-            directed=False,
-        )
+    # The matchings' cache has the components already (its graph is this one
+    # without the loops, which join no two nodes): 0.14 s on a 7.9e5-quad round.
+    comp = search.session.comp if search.session is not None else _inner_components(g)
     # Each edge's component by its end that is no boundary node. (An opening
     # edge whose long edges both end at the boundary is a loop there: it links
     # its region to the boundary's own component, which may merge such regions

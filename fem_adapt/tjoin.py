@@ -187,6 +187,20 @@ def _ball_exceeds(g: StripGraph, odd: np.ndarray, radius: float, limit: float) -
     return False
 
 
+def _inner_components(g: StripGraph) -> np.ndarray:
+    """(n_nodes,) component label of each node of ``g`` without its boundary node
+    (whose edges join nothing; it is a component of its own): the parts whose
+    minimum T-joins are independent."""
+    b = g.boundary_node
+    inner = (g.u != b) & (g.v != b)
+    n = g.n_nodes
+    ones = np.ones(int(inner.sum()), dtype=np.int8)
+    _, comp = connected_components(
+        coo_matrix((ones, (g.u[inner], g.v[inner])), shape=(n, n)), directed=False
+    )
+    return comp
+
+
 def _edge_degrees(n: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.bincount(u, minlength=n) + np.bincount(v, minlength=n)
 
@@ -1049,14 +1063,8 @@ class TJoinCache:
         self.large = _LARGE_COMPONENT if large is None else large
         self.worker = worker
         self.remote = _REMOTE_COMPONENT if remote is None else remote
-        inner = g.v != g.boundary_node
         n = g.n_nodes
-        _, self.comp = connected_components(
-            coo_matrix(
-                (np.ones(int(inner.sum()), dtype=np.int8), (g.u[inner], g.v[inner])), shape=(n, n)
-            ),
-            directed=False,
-        )
+        self.comp = _inner_components(g)
         self.n_comp = int(self.comp.max()) + 1
         self.size = np.bincount(self.comp, minlength=self.n_comp)
         self.edge_comp = self.comp[g.u]  # ``u`` is never the boundary node
