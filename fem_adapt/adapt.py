@@ -51,6 +51,7 @@ from .errors import (
     InvalidMeshError,
     InvalidProblemError,
     _check_gap,
+    _check_time_limit,
     _preview,
 )
 from .estimate import ESTIMATORS, Indicators
@@ -334,7 +335,6 @@ def stable_refiner(
     templates made it, or a resume checked it) and skips its geometry check;
     outside the loop, call :func:`~fem_adapt.stable.refine_stable`.
     """
-    from .errors import _check_time_limit
     from .stable import refine_stable, warm_worker_for
 
     _check_time_limit(time_limit)
