@@ -22,6 +22,7 @@ from fem_adapt import (
     solve,
 )
 from fem_adapt.meshes import annulus, gmsh_quad_mesh, grid, jittered_grid
+from fem_adapt.stripgraph import StripGraph
 from fem_adapt.tjoin import solve_tjoin
 
 DATA = Path(__file__).parent / "data"
@@ -211,25 +212,32 @@ def test_series_reduction_keeps_the_optimum(instance, no_y_density, seed):
         assert evaluate(problem, reduced.split)[0] == pytest.approx(plain.objective)
 
 
+def _bare_graph(u, v, weight, odd) -> StripGraph:
+    """A strip graph of ``odd.size`` nodes (the boundary node last) with these
+    edges, each its own label and face."""
+    u, v = np.asarray(u, dtype=np.int64), np.asarray(v, dtype=np.int64)
+    odd = np.asarray(odd, dtype=bool)
+    return StripGraph(
+        n_nodes=odd.size,
+        u=u,
+        v=v,
+        weight=np.asarray(weight, dtype=float),
+        label=np.arange(u.size),
+        face=np.arange(u.size),
+        odd=odd,
+        node_face=np.arange(odd.size),
+    )
+
+
 @pytest.mark.parametrize("length", [1, 2, 5])
 def test_series_reduction_that_removes_every_edge(length):
     """A path between two odd nodes: its leaves take every edge, none is left to match."""
-    from fem_adapt.stripgraph import StripGraph
     from fem_adapt.tjoin import min_tjoin
 
     n = length + 2  # the path's nodes and the (unused) boundary node, last
     odd = np.zeros(n, dtype=bool)
     odd[[0, length]] = True
-    g = StripGraph(
-        n_nodes=n,
-        u=np.arange(length),
-        v=np.arange(1, length + 1),
-        weight=np.arange(1.0, length + 1),
-        label=np.arange(length),
-        face=np.zeros(length, dtype=np.int64),
-        odd=odd,
-        node_face=np.zeros(n, dtype=np.int64),
-    )
+    g = _bare_graph(np.arange(length), np.arange(1, length + 1), np.arange(1.0, length + 1), odd)
     used, value, info = min_tjoin(g, reduce=True)
     assert info["reduced_edges"] == 0
     assert np.array_equal(np.sort(used), np.arange(length))
@@ -454,7 +462,6 @@ def test_ball_exceeds_only_where_the_ball_does(n, data, radius, limit):
     around T (the boundary node left out) holds more than ``limit`` nodes."""
     from scipy.sparse.csgraph import dijkstra
 
-    from fem_adapt.stripgraph import StripGraph
     from fem_adapt.tjoin import _ball_exceeds, _metric
 
     k = data.draw(st.integers(0, 3 * n))
@@ -467,16 +474,7 @@ def test_ball_exceeds_only_where_the_ball_does(n, data, radius, limit):
     w = np.array(data.draw(st.lists(weights, min_size=u.size, max_size=u.size)), dtype=float)
     odd = np.zeros(n, dtype=bool)
     odd[data.draw(st.lists(ends, max_size=n))] = True
-    g = StripGraph(
-        n_nodes=n,
-        u=u,
-        v=v,
-        weight=w,
-        label=np.arange(u.size),
-        face=np.arange(u.size),
-        odd=odd,
-        node_face=np.arange(n),
-    )
+    g = _bare_graph(u, v, w, odd)
     seeds = np.flatnonzero(odd)
     if _ball_exceeds(g, seeds, radius, limit):
         dist = dijkstra(_metric(g), directed=False, indices=seeds, limit=radius, min_only=True)
@@ -492,37 +490,17 @@ def test_ball_exceeds_only_where_the_ball_does(n, data, radius, limit):
 def test_ball_exceeds_steps_along_short_edges_within_the_radius(weight, radius, expected):
     """A path 0 - 1 - 2 (node 3 the boundary node), T = {0}, more than 1 node
     asked for: only an edge of weight <= 1 is a step, and only within the radius."""
-    from fem_adapt.stripgraph import StripGraph
     from fem_adapt.tjoin import _ball_exceeds
 
-    g = StripGraph(
-        n_nodes=4,
-        u=np.array([0, 1, 2]),
-        v=np.array([1, 2, 3]),
-        weight=np.array([weight, weight, 1.0]),
-        label=np.arange(3),
-        face=np.arange(3),
-        odd=np.array([True, False, False, False]),
-        node_face=np.arange(4),
-    )
+    g = _bare_graph([0, 1, 2], [1, 2, 3], [weight, weight, 1.0], [True, False, False, False])
     assert _ball_exceeds(g, np.array([0]), radius, 1.0) is expected
 
 
 def test_ball_exceeds_does_not_step_through_the_boundary_node():
     """Nodes 0 and 1 both meet the boundary node 2 only: T = {0} reaches nothing."""
-    from fem_adapt.stripgraph import StripGraph
     from fem_adapt.tjoin import _ball_exceeds
 
-    g = StripGraph(
-        n_nodes=3,
-        u=np.array([0, 1]),
-        v=np.array([2, 2]),
-        weight=np.ones(2),
-        label=np.arange(2),
-        face=np.arange(2),
-        odd=np.array([True, False, False]),
-        node_face=np.arange(3),
-    )
+    g = _bare_graph([0, 1], [2, 2], np.ones(2), [True, False, False])
     assert not _ball_exceeds(g, np.array([0]), 4.0, 1.0)
     assert _ball_exceeds(g, np.array([0, 1]), 4.0, 1.0)
 
