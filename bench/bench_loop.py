@@ -11,7 +11,8 @@ tables and writes ``bench/RESULTS_loop.md``:
    targets at <= 25%; and the time per element of each stage (linear growth
    means a flat column). Once with the stable refinement (the loop's default,
    up to ``--stable-max`` elements) and once with the simple one (y-faces in
-   parametric squares).
+   parametric squares). Then the stable loop with Q2 elements (up to
+   ``--q2-max``), whose solve costs 4 to 6 times Q1's on a mesh of the same size.
 2. **DOFs for 1%.** DOFs that adaptive and uniform Q1 need on the L-shape to
    bring the energy error to 1% of the solution's energy norm: the first round
    at or below 1%, and the crossing interpolated in log-log between the two
@@ -106,8 +107,8 @@ class Timed:
         return out
 
 
-def run_rounds(refiner, n0: int, max_elements: int):
-    case = make_case("Q1", n=n0)
+def run_rounds(refiner, n0: int, max_elements: int, element: str = "Q1"):
+    case = make_case(element, n=n0)
     result = adapt(
         case.problem,
         case.mesh,
@@ -258,6 +259,9 @@ def main() -> None:
     parser.add_argument(
         "--replay-max", type=float, default=1.1e6, help="replay rounds up to this many elements"
     )
+    parser.add_argument(
+        "--q2-max", type=float, default=5e5, help="the stable Q2 run up to this many elements"
+    )
     parser.add_argument("--out", default=str(HERE / "RESULTS_loop.md"))
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -291,6 +295,29 @@ def main() -> None:
         table = rounds_table(result, refiner.parts, 10_000)
         print("\n".join(table), flush=True)
         out += [f"## Rounds: {name}", "", *table, "", f"Total wall time {total:.0f} s.", ""]
+    # Q2: the same loop with the case's other element. Its solve costs 4 to 6 times
+    # Q1's on the same mesh (4 times the DOFs), while refinement and transfer act
+    # on elements, so the share of the solve is what a Q2 study sees.
+    q2_max = int(min(args.q2_max, max_el))
+    stable_q2 = Timed(stable_step)
+    print(f"== stable refinement, Q2, up to {q2_max} elements", flush=True)
+    start = time.perf_counter()
+    result, _ = run_rounds(stable_q2, 8, q2_max, element="Q2")
+    total = time.perf_counter() - start
+    table = rounds_table(result, stable_q2.parts, 10_000)
+    print("\n".join(table), flush=True)
+    out += [
+        "## Rounds: stable refinement, Q2",
+        "",
+        "The same loop with Q2 elements (the L-shape case's `--element Q2`): its own"
+        " rounds (the Q2 estimator marks other edges), so its meshes differ from the"
+        " Q1 run's.",
+        "",
+        *table,
+        "",
+        f"Total wall time {total:.0f} s.",
+        "",
+    ]
     print("== replay: solve vs refinement + transfer, min of 3 interleaved runs", flush=True)
     out += [
         "## Side by side: solve vs refinement + transfer (simple), min of 3 interleaved runs",

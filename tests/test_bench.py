@@ -66,6 +66,14 @@ def test_bench_loop_pieces():
     stable = bench.Timed(bench.stable_step, keep_min=500, keep_max=5000)
     result, _ = bench.run_rounds(stable, 2, 3000)
     assert len(bench.replay_table(stable.inputs, repeats=1, stable=True)) == 2 + len(stable.inputs)
+    # The Q2 run: the case's other element, so about four DOFs per element.
+    q2 = bench.Timed(bench.stable_step)
+    result, _ = bench.run_rounds(q2, 2, 600, element="Q2")
+    last = result.rows[-1]
+    assert last["dofs"] > 3 * last["elements"]
+    assert len(bench.rounds_table(result, q2.parts, 0)) == 2 + len(
+        [r for r in result.rows if r["splits"] is not None]
+    )
 
 
 def test_bench_refine_pieces():
