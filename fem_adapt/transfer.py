@@ -213,13 +213,23 @@ def _pull_back(
         moving = np.abs(r).max(axis=0) > 1e-15 * scale
         active, r, jac = active[moving], r[:, moving], jac[:, :, moving]
         det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
-        xi[0, active] += (jac[1, 1] * r[0] - jac[0, 1] * r[1]) / det
-        xi[1, active] += (jac[0, 0] * r[1] - jac[1, 0] * r[0]) / det
+        # A candidate cell that does not hold the point can send Newton onto the fold
+        # of its bilinear map (det 0) or far off it: such a point becomes nan, which
+        # _outside rejects, and leaves the iteration.
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            xi[0, active] += (jac[1, 1] * r[0] - jac[0, 1] * r[1]) / det
+            xi[1, active] += (jac[0, 0] * r[1] - jac[1, 0] * r[0]) / det
+        lost = ~np.isfinite(xi[:, active]).all(axis=0)
+        if lost.any():
+            xi[:, active[lost]] = np.nan
+            active = active[~lost]
     return xi
 
 
 def _outside(xi: np.ndarray, tol: float = 1e-9) -> np.ndarray:
-    return np.any((xi < -tol) | (xi > 1.0 + tol), axis=0)
+    """(N,) bool: points ``xi`` (2, N) off the reference square, or not finite (a
+    failed pull-back: a nan compares False with everything, so it would pass)."""
+    return ~np.all((xi >= -tol) & (xi <= 1.0 + tol), axis=0)
 
 
 def _relocate(mesh_old, cell, xi, target, candidates) -> None:
@@ -424,6 +434,17 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
         xp = _pull_back(corners_old[:, :, cells], target, xp)
         if candidates is not None:
             _relocate(mesh_old, cells, xp, target, candidates)  # updates ``cell`` in place
+        lost = np.flatnonzero(~np.isfinite(xp).all(axis=0))
+        if lost.size:
+            # A nan would drop out of the matrix below (|nan| > tol is False) and
+            # leave a silently wrong row.
+            j = lost[0]
+            raise InvalidProblemError(
+                f"cannot locate new DOF {int(dof_of_point[lo + j])} (at "
+                f"({target[0, j]:.6g}, {target[1, j]:.6g})) in old cell {int(cells[j])}: "
+                f"the cell's bilinear map is degenerate there ({lost.size} such DOFs "
+                "in this chunk)"
+            )
         rows_of_part = dof_of_point[part]
         phi[:, rows_of_part] = reference_basis(name, xp, values_only=True)[0]
         cols[:, rows_of_part] = old_dofs[:, cells]

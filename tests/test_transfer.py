@@ -304,3 +304,45 @@ def test_nested_flag_holds_only_where_children_lie_on_their_parents_map():
             assert np.abs(old - new)[off].max() > 1e-6
         mesh, history = r.mesh, r.history
     assert off_map > 0  # the case arises
+
+
+def test_a_failed_pull_back_is_outside_and_silent():
+    # A candidate cell that does not hold the point can drive Newton onto the fold
+    # of its bilinear map: the point must come back non-finite (no RuntimeWarning)
+    # and count as outside, so that no cell takes it with a nan location (a nan
+    # fails every comparison, and |nan| > tol dropped its row's entries silently).
+    import warnings
+
+    from fem_adapt.transfer import _outside, _pull_back
+
+    # Corners on one line: det = 0 everywhere; and a folded (bow-tie) quad.
+    flat = np.array([[[0.0, 1.0, 2.0, 3.0]], [[0.0, 0.0, 0.0, 0.0]]]).transpose(0, 2, 1)
+    bowtie = np.array([[[0.0, 1.0, 0.0, 1.0]], [[0.0, 0.0, 1.0, 1.0]]]).transpose(0, 2, 1)
+    corners = np.concatenate([flat, bowtie], axis=2)  # (2, 4, 2)
+    # On the bow-tie, y = b and x = a + b - 2ab: at b = 0.5 every a gives x = 0.5,
+    # so (0.25, 0.5) has no preimage and the Jacobian is singular on that line.
+    target = np.array([[0.5, 0.25], [1.0, 0.5]])
+    start = np.full((2, 2), 0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        xi = _pull_back(corners, target, start, iterations=20)
+    assert not np.isfinite(xi).any()
+    assert _outside(xi).all()
+    assert _outside(np.array([[np.nan, 0.5], [0.5, np.nan]])).all()
+    assert not _outside(np.array([[0.0, 1.0 + 1e-12, 0.5], [1.0, 0.0, 0.5]])).any()
+    assert _outside(np.array([[1.1, -0.1], [0.5, 0.5]])).all()
+
+
+def test_a_dof_no_cell_can_locate_is_an_error(jittered, cases, monkeypatch):
+    import fem_adapt.transfer as transfer_module
+
+    real = transfer_module._pull_back
+
+    def failing(corners, target, xi, iterations=8):
+        out = real(corners, target, xi, iterations)
+        out[:, :1] = np.nan  # the first point of every chunk fails
+        return out
+
+    monkeypatch.setattr(transfer_module, "_pull_back", failing)
+    with pytest.raises(InvalidProblemError, match=r"cannot locate new DOF \d+ .* old cell \d+"):
+        transfer_plan(cases[0], CellBasis(jittered, ElementQuad2()))
