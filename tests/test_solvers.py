@@ -459,10 +459,16 @@ def test_min_tjoin_whole_false_signals_before_reducing(monkeypatch):
 )
 def test_ball_exceeds_only_where_the_ball_does(n, data, radius, limit):
     """``_ball_exceeds`` may only say True where the Dijkstra ball of ``radius``
-    around T (the boundary node left out) holds more than ``limit`` nodes."""
+    around T (the boundary node left out) holds more than ``limit`` nodes.
+
+    The ball of the true distances: parallel edges count at their cheapest
+    (``_metric``, which only steers the solve, adds them up, so its ball may be
+    smaller: a falsified example had edges of 0.5 and 1.0 between two nodes).
+    """
+    from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import dijkstra
 
-    from fem_adapt.tjoin import _ball_exceeds, _metric
+    from fem_adapt.tjoin import _ball_exceeds
 
     k = data.draw(st.integers(0, 3 * n))
     ends = st.integers(0, n - 2)  # node n - 1 is the boundary node
@@ -477,7 +483,13 @@ def test_ball_exceeds_only_where_the_ball_does(n, data, radius, limit):
     g = _bare_graph(u, v, w, odd)
     seeds = np.flatnonzero(odd)
     if _ball_exceeds(g, seeds, radius, limit):
-        dist = dijkstra(_metric(g), directed=False, indices=seeds, limit=radius, min_only=True)
+        ok = (v != n - 1) & np.isfinite(w)
+        lo, hi, wk = np.minimum(u, v)[ok], np.maximum(u, v)[ok], w[ok]
+        order = np.lexsort((wk, hi, lo))  # per pair, the cheapest first
+        lo, hi, wk = lo[order], hi[order], wk[order]
+        first = np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])][: lo.size]
+        metric = csr_matrix((wk[first], (lo[first], hi[first])), shape=(n, n))
+        dist = dijkstra(metric, directed=False, indices=seeds, limit=radius, min_only=True)
         inside = np.isfinite(dist)
         inside[n - 1] = False
         assert np.count_nonzero(inside) > limit
