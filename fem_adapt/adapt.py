@@ -59,7 +59,7 @@ from .formulation import as_topology, formulate
 from .mark import MARKINGS, Marking, mark
 from .solve import solve as solve_refinement
 from .templates import MeshHistory, RefinedMesh, apply_refinement
-from .topology import quad_topology
+from .topology import quad_topology, share_facets
 from .transfer import region_candidates, transfer_plan
 from .validate import validate_refinement
 
@@ -806,6 +806,10 @@ def _refine(refine_fn, state: _State, split, k: int, options: AdaptOptions, row:
 
 def _transfer(refined: RefinedMesh, solution, previous, k: int, row: dict) -> np.ndarray:
     def run():
+        # The refined mesh's facets from its topology (kept from the validation, or
+        # built here): scikit-fem would build them with np.unique, at 4 to 5 times
+        # the cost, for this Q2 transfer's DOFs or for the next solve.
+        share_facets(refined.mesh)
         # Children of opened y-regions may lie in any face of their region.
         candidates = region_candidates(
             getattr(previous, "regions", None), solution.basis.mesh.t.shape[1]

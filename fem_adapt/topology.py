@@ -17,7 +17,13 @@ from scipy.sparse.csgraph import connected_components
 
 from .errors import InvalidMeshError, _preview
 
-__all__ = ["QuadTopology", "quad_topology", "check_quad_mesh", "corner_cross_products"]
+__all__ = [
+    "QuadTopology",
+    "quad_topology",
+    "check_quad_mesh",
+    "corner_cross_products",
+    "share_facets",
+]
 
 
 def _frozen(*arrays: np.ndarray) -> None:
@@ -394,3 +400,60 @@ def quad_topology(
     if keep:
         _remember(*given, topo, check)
     return topo
+
+
+#: scikit-fem's local facets of a quadrilateral (``RefQuad.facets``), which the
+#: topology's local edges match: edge k joins corners k and k + 1.
+_SKFEM_QUAD_FACETS = [[0, 1], [1, 2], [2, 3], [0, 3]]
+
+
+def share_facets(mesh, topo: QuadTopology | None = None) -> bool:
+    """Give a scikit-fem quad mesh its topology's edges as its facets.
+
+    scikit-fem builds ``mesh.facets``, ``mesh.t2f`` and ``mesh.f2t`` on their
+    first use (a solve's boundary DOFs, a Q2 basis, an estimator's facet
+    jumps) with ``np.unique`` over columns: 0.7 s for 1.8e5 quads. The
+    topology holds the same arrays (sorted vertex pairs in lexicographic
+    order, local edge ``k`` between corners ``k`` and ``k + 1``, the first
+    cell of an edge its lowest local-major index) and builds them in 0.13 s,
+    or not at all when the mesh's topology is kept already (an adaptive
+    round's validation builds it).
+
+    Parameters
+    ----------
+    mesh : skfem.MeshQuad1
+        Changed in place: only scikit-fem's lazily built facet arrays, with the
+        values it would compute itself.
+    topo : QuadTopology, optional
+        Of ``mesh``; by default :func:`quad_topology` of its arrays (unchecked).
+
+    Returns
+    -------
+    bool
+        Whether the facets were set: not when ``mesh`` has them already, is not
+        a ``MeshQuad1``, or scikit-fem numbers its quad facets otherwise.
+
+    Raises
+    ------
+    InvalidMeshError
+        When ``topo`` is not the topology of ``mesh``.
+    """
+    from skfem import MeshQuad1
+
+    if type(mesh) is not MeshQuad1 or hasattr(mesh, "_facets"):
+        return False
+    refdom = getattr(getattr(mesh, "elem", None), "refdom", None)
+    if np.asarray(getattr(refdom, "facets", [])).tolist() != _SKFEM_QUAD_FACETS:
+        return False  # a scikit-fem that numbers them otherwise builds its own
+    if topo is None:
+        topo = quad_topology(mesh.p, mesh.t, check=False)
+    if topo.t.shape != mesh.t.shape or not np.array_equal(topo.t, mesh.t):
+        raise InvalidMeshError(
+            f"the topology is not of this mesh: its cells {topo.t.shape} differ from the "
+            f"mesh's {mesh.t.shape}"
+        )
+    # scikit-fem's own dtypes: facets as t, t2f as np.unique's inverse, f2t int32.
+    mesh._facets = topo.edges.astype(mesh.t.dtype)
+    mesh._t2f = topo.face_edges.astype(np.intp)
+    mesh._f2t = topo.edge_faces.astype(np.int32)
+    return True
