@@ -39,6 +39,7 @@ from warm import warm_memory  # noqa: E402
 from cases.lshape import make_case  # noqa: E402
 from fem_adapt import apply_refinement, formulate, quad_topology, solve  # noqa: E402
 from fem_adapt.adapt import adapt, square_faces  # noqa: E402
+from fem_adapt.topology import share_facets  # noqa: E402
 from fem_adapt.transfer import region_candidates, transfer_plan  # noqa: E402
 
 STAGES = ("t_solve", "t_estimate", "t_mark", "t_refine", "t_validate", "t_transfer")
@@ -177,16 +178,23 @@ def replay_table(
                 _boundaries=saved._boundaries,
                 _subdomains=saved._subdomains,
             )
+            # As the loop's meshes come: with their topology (the validation's) and
+            # the facets shared from it (the previous round's transfer, timed there).
+            share_facets(mesh)
             t0 = time.perf_counter()
             fe = case.problem.solve(mesh)
             t1 = time.perf_counter()
             out, candidates, times = step(mesh, split, history, previous, c)
             refined = getattr(out, "refined", out)
+            t3 = time.perf_counter()
+            # The loop's validation builds the refined mesh's topology (t_validate).
+            quad_topology(refined.mesh.p, refined.mesh.t, check=False)
             t4 = time.perf_counter()
+            share_facets(refined.mesh)  # as the loop's transfer stage does
             transfer_plan(refined, fe.basis, candidates=candidates).apply(fe.u)
             t5 = time.perf_counter()
             solves.append(t1 - t0)
-            totals.append(t5 - t1)
+            totals.append(t3 - t1 + t5 - t4)
             parts.append((times["formulate"], times["tjoin"], times["apply"], t5 - t4))
         best = parts[int(np.argmin(totals))]
         new = refined.mesh.t.shape[1]
@@ -327,6 +335,11 @@ def main() -> None:
         " three times in turn, each time on a fresh copy of the mesh (as the loop's"
         " rounds are: scikit-fem caches what it computes on a mesh); the minimum of each"
         " side is kept (single timings on this shared machine vary by up to 2x)."
+        " Each copy comes as the loop's meshes do: with its topology built and its"
+        " facets shared from it (`share_facets`, which the loop runs in the transfer"
+        " stage of the round before); the refined mesh's topology is built outside the"
+        " times, as the loop's validation builds it, and sharing its facets is part of"
+        " the transfer."
         " Validation (`validate_refinement`, on by default in the loop) is not counted;"
         " the loop table above reports it.",
         "",
