@@ -391,22 +391,15 @@ def _edge_trace(basis, u: np.ndarray, facets: np.ndarray, side: int, order: int)
     dofs = basis.element_dofs[:, grouped]
     vector = isinstance(basis.elem, ElementVector)
     comps = [u[dofs[c::2]] for c in range(2)] if vector else [u[dofs]]
-    n_local = comps[0].shape[0]
     jac = np.empty((2, 2, n, q))
     g_ref = np.empty((len(comps), 2, n, q))
     for g in range(8):
         lo, hi = int(bounds[g]), int(bounds[g + 1])
         if lo == hi:
             continue
-        m = hi - lo
-        # jac[i, a, e, r] = sum_j corners[i, j, e] dpsi[a, j, r]
-        psi = dpsi_tab[g].transpose(1, 0, 2).reshape(4, 2 * q)
-        prod = np.matmul(corners[:, :, lo:hi].transpose(0, 2, 1), psi)  # (2, m, 2q)
-        jac[:, :, lo:hi] = prod.reshape(2, m, 2, q).transpose(0, 2, 1, 3)
-        phi = dphi_tab[g].transpose(1, 0, 2).reshape(n_local, 2 * q)
+        jac[:, :, lo:hi] = _contract(corners[:, :, lo:hi], dpsi_tab[g])
         for c, uc in enumerate(comps):
-            # g_ref[a, e, r] = sum_k dphi[a, k, r] u[k, e]
-            g_ref[c][:, lo:hi] = (uc[:, lo:hi].T @ phi).reshape(m, 2, q).transpose(1, 0, 2)
+            g_ref[c][:, lo:hi] = _contract(uc[None, :, lo:hi], dphi_tab[g])[0]
     det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
     inv = (
         np.stack([np.stack([jac[1, 1], -jac[0, 1]]), np.stack([-jac[1, 0], jac[0, 0]])]) / det
