@@ -165,7 +165,13 @@ def _dof_points(mesh, cells: np.ndarray, local_dof: np.ndarray, table: np.ndarra
     at = np.flatnonzero(vertex)
     out[:, at] = mesh.p[:, mesh.t[corner[at], cells[at]]]
     at = np.flatnonzero(~vertex)
-    out[:, at] = np.einsum("djn,nj->dn", mesh.p[:, mesh.t[:, cells[at]]], table[local_dof[at]])
+    # Corner by corner (an einsum over the gathered (2, 4, n) corners took 80% of
+    # this function on a 2e5-cell Q2 round).
+    c, w = cells[at], np.ascontiguousarray(table[local_dof[at]].T)  # w (4, n)
+    acc = mesh.p[:, mesh.t[0, c]] * w[0]
+    for j in range(1, 4):
+        acc += mesh.p[:, mesh.t[j, c]] * w[j]
+    out[:, at] = acc
     return out
 
 
@@ -421,9 +427,10 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
                 f"candidates must have shape ({mesh_old.t.shape[1]}, K), got {candidates.shape}"
             )
     n_local_old = old_dofs.shape[0]
-    # Written in DOF order (rows of the matrix) straight from the cell-ordered chunks.
-    phi = np.empty((n_local_old, n_new))
-    cols = np.empty((n_local_old, n_new), dtype=old_dofs.dtype)
+    # Written in DOF order (rows of the matrix) straight from the cell-ordered chunks,
+    # a row per new DOF, so that the CSR arrays below are contiguous selections.
+    phi = np.empty((n_new, n_local_old))
+    cols = np.empty((n_new, n_local_old), dtype=old_dofs.dtype)
     # Old corners per cell once: ``cell`` is sorted, so the chunks' gathers stream.
     corners_old = mesh_old.p[:, mesh_old.t]  # (2, 4, M)
     for lo in range(0, n_new, _CHUNK):
@@ -446,16 +453,15 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
                 "in this chunk)"
             )
         rows_of_part = dof_of_point[part]
-        phi[:, rows_of_part] = reference_basis(name, xp, values_only=True)[0]
-        cols[:, rows_of_part] = old_dofs[:, cells]
+        phi[rows_of_part] = reference_basis(name, xp, values_only=True)[0].T
+        cols[rows_of_part] = old_dofs[:, cells].T
     # Lagrange functions vanish at most nested points; drop round-off zeros. Row j
-    # holds the kept entries of column j of phi: build the CSR arrays directly
-    # (a COO matrix would sort all entries).
-    keep = np.abs(phi) > 1e-14  # (n_local_old, N_new)
+    # holds the kept entries of row j of phi: build the CSR arrays directly (a COO
+    # matrix would sort all entries).
+    keep = np.abs(phi) > 1e-14  # (N_new, n_local_old)
     indptr = np.zeros(n_new + 1, dtype=np.int64)
-    np.cumsum(keep.sum(axis=0), out=indptr[1:])
-    mask = keep.T  # row-major over (new DOF, local old DOF)
-    matrix = csr_matrix((phi.T[mask], cols.T[mask], indptr), shape=(n_new, n_old))
+    np.cumsum(keep.sum(axis=1), out=indptr[1:])
+    matrix = csr_matrix((phi[keep], cols[keep], indptr), shape=(n_new, n_old))
     table = np.zeros(256, dtype=bool)
     table[list(NESTED_TEMPLATES)] = True
     by_template = table[np.asarray(refined.template, dtype=np.int64) & 0xFF]
