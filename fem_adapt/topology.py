@@ -447,7 +447,7 @@ def share_facets(mesh, topo: QuadTopology | None = None) -> bool:
         return False  # a scikit-fem that numbers them otherwise builds its own
     if topo is None:
         topo = quad_topology(mesh.p, mesh.t, check=False)
-    if topo.t.shape != mesh.t.shape or not np.array_equal(topo.t, mesh.t):
+    elif not np.array_equal(topo.t, mesh.t):
         raise InvalidMeshError(
             f"the topology is not of this mesh: its cells {topo.t.shape} differ from the "
             f"mesh's {mesh.t.shape}"

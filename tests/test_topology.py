@@ -67,7 +67,8 @@ def test_share_facets_leaves_other_meshes_alone():
     assert not share_facets(tri)
     assert not hasattr(tri, "_facets")
     # A topology of another mesh is refused, not shared.
-    other = quad_topology(*(a.copy() for a in (jittered_grid(3, 4).p, jittered_grid(3, 4).t)))
+    grid = jittered_grid(3, 4)
+    other = quad_topology(grid.p.copy(), grid.t.copy())
     fresh = _copy(mesh)
     with pytest.raises(InvalidMeshError, match="not of this mesh"):
         share_facets(fresh, other)
