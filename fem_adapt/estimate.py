@@ -251,7 +251,7 @@ def hessian(basis: CellBasis, u: np.ndarray, x: np.ndarray | None = None) -> np.
     for uc in comps:  # (n, M)
         d1 = _contract(uc[None], dphi)[0]  # (2, M, q): d u / d xi_a
         d2 = _contract(uc[None], ddphi.reshape(4, *ddphi.shape[2:]))[0]
-        d2 = d2.reshape(2, 2, *d2.shape[1:]).copy()  # (2, 2, M, q)
+        d2 = d2.reshape(2, 2, *d2.shape[1:])  # (2, 2, M, q): a view of its own product
         g = inv[0] * d1[0][None] + inv[1] * d1[1][None]  # g_i = sum_a inv[a, i] d1[a]
         corr = g[0] * mixed[0][:, None] + g[1] * mixed[1][:, None]
         d2[0, 1] -= corr
