@@ -292,40 +292,33 @@ def main() -> None:
     ]
     simple = Timed(simple_step, keep_max=int(args.replay_max))
     stable = Timed(stable_step, keep_max=stable_max)
-    for name, refiner, cap in (
-        ("simple refinement (y-configurations in parametric squares)", simple, max_el),
-        ("stable refinement (paper Problem 13)", stable, stable_max),
-    ):
-        print(f"== {name}, up to {cap} elements", flush=True)
-        start = time.perf_counter()
-        result, _ = run_rounds(refiner, 8, cap)
-        total = time.perf_counter() - start
-        table = rounds_table(result, refiner.parts, 10_000)
-        print("\n".join(table), flush=True)
-        out += [f"## Rounds: {name}", "", *table, "", f"Total wall time {total:.0f} s.", ""]
     # Q2: the same loop with the case's other element. Its solve costs 4 to 6 times
     # Q1's on the same mesh (4 times the DOFs), while refinement and transfer act
     # on elements, so the share of the solve is what a Q2 study sees.
-    q2_max = int(min(args.q2_max, max_el))
-    stable_q2 = Timed(stable_step)
-    print(f"== stable refinement, Q2, up to {q2_max} elements", flush=True)
-    start = time.perf_counter()
-    result, _ = run_rounds(stable_q2, 8, q2_max, element="Q2")
-    total = time.perf_counter() - start
-    table = rounds_table(result, stable_q2.parts, 10_000)
-    print("\n".join(table), flush=True)
-    out += [
-        "## Rounds: stable refinement, Q2",
-        "",
+    q2_intro = [
         "The same loop with Q2 elements (the L-shape case's `--element Q2`): its own"
         " rounds (the Q2 estimator marks other edges), so its meshes differ from the"
         " Q1 run's.",
         "",
-        *table,
-        "",
-        f"Total wall time {total:.0f} s.",
-        "",
     ]
+    for name, refiner, cap, element, intro in (
+        ("simple refinement (y-configurations in parametric squares)", simple, max_el, "Q1", []),
+        ("stable refinement (paper Problem 13)", stable, stable_max, "Q1", []),
+        (
+            "stable refinement, Q2",
+            Timed(stable_step),
+            int(min(args.q2_max, max_el)),
+            "Q2",
+            q2_intro,
+        ),
+    ):
+        print(f"== {name}, up to {cap} elements", flush=True)
+        start = time.perf_counter()
+        result, _ = run_rounds(refiner, 8, cap, element=element)
+        total = time.perf_counter() - start
+        table = rounds_table(result, refiner.parts, 10_000)
+        print("\n".join(table), flush=True)
+        out += [f"## Rounds: {name}", "", *intro, *table, "", f"Total wall time {total:.0f} s.", ""]
     print("== replay: solve vs refinement + transfer, min of 3 interleaved runs", flush=True)
     out += [
         "## Side by side: solve vs refinement + transfer (simple), min of 3 interleaved runs",
