@@ -148,6 +148,40 @@ def rounds_table(result, parts, min_elements: int) -> list[str]:
     return lines
 
 
+def _fresh_copy(saved):
+    """A copy of ``saved`` as the loop's meshes come: topology built, facets shared."""
+    # A fresh mesh each run, as the loop's rounds have: scikit-fem keeps what it
+    # computes on a mesh (facets, mappings), and a solve on a mesh solved before
+    # had taken 35-40% less time (a review of this bench).
+    mesh = type(saved)(
+        saved.p.copy(),
+        saved.t.copy(),
+        _boundaries=saved._boundaries,
+        _subdomains=saved._subdomains,
+    )
+    # The previous round's transfer shared them (timed there).
+    share_facets(mesh)
+    return mesh
+
+
+def _refine_and_transfer(step, mesh, split, history, previous, c, fe):
+    """One refinement step and the transfer of ``fe`` onto its mesh, as the loop runs
+    them; the refined mesh's topology is built outside the times (the loop's
+    validation builds it). Returns the refined mesh, the total time and the parts
+    (formulate, refinement solve, apply, transfer)."""
+    t0 = time.perf_counter()
+    out, candidates, times = step(mesh, split, history, previous, c)
+    refined = getattr(out, "refined", out)
+    t1 = time.perf_counter()
+    quad_topology(refined.mesh.p, refined.mesh.t, check=False)
+    t2 = time.perf_counter()
+    share_facets(refined.mesh)  # as the loop's transfer stage does
+    transfer_plan(refined, fe.basis, candidates=candidates).apply(fe.u)
+    t3 = time.perf_counter()
+    parts = (times["formulate"], times["tjoin"], times["apply"], t3 - t2)
+    return refined, t1 - t0 + t3 - t2, parts
+
+
 def replay_table(
     inputs: dict[int, tuple], c: float = 1.0, repeats: int = 3, stable: bool = False
 ) -> list[str]:
@@ -156,7 +190,10 @@ def replay_table(
     The two are interleaved and the minimum of each is kept, so that the noise of
     a shared machine (which moves single timings by a factor of up to two) hits
     both sides alike. ``stable``: the inputs are the stable run's (with the
-    previous round's regions) and the refinement is the stable one.
+    previous round's regions) and the refinement is the stable one; the simple
+    refinement (Problem 6) of the same mesh and S runs in turn too, for the least
+    an exact refinement of that S costs: one minimum T-join, its templates and
+    the transfer.
     """
     case = make_case("Q1")
     head = (
@@ -164,45 +201,43 @@ def replay_table(
         " (min) | formulate / refinement solve / apply / transfer s | ratio |"
         " refine + transfer us/refined elem |"
     )
-    lines = [head, "|" + "---|" * 8]
+    if stable:
+        head += (
+            " simple, same S: refine + transfer s (min) | simple: ratio |"
+            " simple: T-join alone / solve |"
+        )
+    lines = [head, "|" + "---|" * (11 if stable else 8)]
     step = stable_step if stable else simple_step
     for k, (saved, split, history, previous) in sorted(inputs.items()):
-        solves, totals, parts = [], [], []
+        solves, totals, parts, simple_totals, tjoins = [], [], [], [], []
         for _ in range(repeats):
-            # A fresh mesh each run, as the loop's rounds have: scikit-fem keeps what
-            # it computes on a mesh (facets, mappings), and a solve on a mesh solved
-            # before had taken 35-40% less time (a review of this bench).
-            mesh = type(saved)(
-                saved.p.copy(),
-                saved.t.copy(),
-                _boundaries=saved._boundaries,
-                _subdomains=saved._subdomains,
-            )
-            # As the loop's meshes come: with their topology (the validation's) and
-            # the facets shared from it (the previous round's transfer, timed there).
-            share_facets(mesh)
+            mesh = _fresh_copy(saved)
             t0 = time.perf_counter()
             fe = case.problem.solve(mesh)
-            t1 = time.perf_counter()
-            out, candidates, times = step(mesh, split, history, previous, c)
-            refined = getattr(out, "refined", out)
-            t3 = time.perf_counter()
-            # The loop's validation builds the refined mesh's topology (t_validate).
-            quad_topology(refined.mesh.p, refined.mesh.t, check=False)
-            t4 = time.perf_counter()
-            share_facets(refined.mesh)  # as the loop's transfer stage does
-            transfer_plan(refined, fe.basis, candidates=candidates).apply(fe.u)
-            t5 = time.perf_counter()
-            solves.append(t1 - t0)
-            totals.append(t3 - t1 + t5 - t4)
-            parts.append((times["formulate"], times["tjoin"], times["apply"], t5 - t4))
+            solves.append(time.perf_counter() - t0)
+            refined, total, part = _refine_and_transfer(step, mesh, split, history, previous, c, fe)
+            totals.append(total)
+            parts.append(part)
+            if stable:
+                _, total, part = _refine_and_transfer(
+                    simple_step, _fresh_copy(saved), split, history, None, c, fe
+                )
+                simple_totals.append(total)
+                tjoins.append(part[1])
         best = parts[int(np.argmin(totals))]
         new = refined.mesh.t.shape[1]
-        lines.append(
-            f"| {k} | {mesh.t.shape[1]} | {new} | {min(solves):.3f} | {min(totals):.3f} | "
+        solve_s = min(solves)
+        line = (
+            f"| {k} | {mesh.t.shape[1]} | {new} | {solve_s:.3f} | {min(totals):.3f} | "
             + " / ".join(f"{x:.3f}" for x in best)
-            + f" | {100 * min(totals) / min(solves):.0f}% | {1e6 * min(totals) / new:.2f} |"
+            + f" | {100 * min(totals) / solve_s:.0f}% | {1e6 * min(totals) / new:.2f} |"
         )
+        if stable:
+            line += (
+                f" {min(simple_totals):.3f} | {100 * min(simple_totals) / solve_s:.0f}% |"
+                f" {100 * min(tjoins) / solve_s:.0f}% |"
+            )
+        lines.append(line)
         print(lines[-1], flush=True)
     return lines
 
@@ -345,7 +380,11 @@ def main() -> None:
         "",
         "The same for the kept rounds of the stable run: formulate_stable (with the"
         " previous round's y-regions), solve_stable, apply_stable, and the transfer with"
-        " the opened regions' faces as candidate cells, as the loop runs them.",
+        " the opened regions' faces as candidate cells, as the loop runs them."
+        " In turn with them, the simple refinement (Problem 6, y-faces in parametric"
+        " squares) of the same mesh and S, with its transfer: the least an exact"
+        " refinement of that S costs (one minimum T-join, its templates, the"
+        " transfer); its T-join alone is the matching library's share.",
         "",
         *replay_table(stable.inputs, stable=True),
         "",

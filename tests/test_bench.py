@@ -65,7 +65,12 @@ def test_bench_loop_pieces():
     assert all(line.rstrip().endswith("|") and "%" in line for line in replay[2:])
     stable = bench.Timed(bench.stable_step, keep_min=500, keep_max=5000)
     result, _ = bench.run_rounds(stable, 2, 3000)
-    assert len(bench.replay_table(stable.inputs, repeats=1, stable=True)) == 2 + len(stable.inputs)
+    stable_replay = bench.replay_table(stable.inputs, repeats=1, stable=True)
+    assert len(stable_replay) == 2 + len(stable.inputs)
+    # Every row has the header's columns (with the simple refinement's three).
+    columns = stable_replay[0].count("|")
+    assert columns == replay[0].count("|") + 3
+    assert all(line.count("|") == columns and line.count("%") == 3 for line in stable_replay[2:])
     # The Q2 run: the case's other element, so about four DOFs per element.
     q2 = bench.Timed(bench.stable_step)
     result, _ = bench.run_rounds(q2, 2, 600, element="Q2")
