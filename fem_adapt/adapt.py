@@ -883,7 +883,7 @@ def _check_input_mesh(mesh, what: str) -> None:
 
 def _check_saved_history(mesh, history) -> None:
     """Refuse a saved history that does not map onto its mesh's corners."""
-    from .stable import HISTORY_RTOL, _history_mismatch
+    from .stable.formulation import HISTORY_RTOL, _history_mismatch
 
     if history.n_faces != mesh.t.shape[1]:
         raise InvalidMeshError(

@@ -14,7 +14,8 @@ import meshio
 import numpy as np
 
 from .errors import InvalidProblemError, MeshReadError, _preview
-from .stable import HISTORY_RTOL, YRegions, _history_mismatch, regions_from_labels
+from .stable import HISTORY_RTOL, YRegions, regions_from_labels
+from .stable.formulation import _history_mismatch
 from .templates import MeshHistory
 
 __all__ = ["state_cell_data", "save_state", "load_state", "saved_state"]

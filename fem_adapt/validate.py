@@ -375,7 +375,7 @@ def _check_mandatory(
 def _check_history(history, ref_topo: QuadTopology | None) -> None:
     """``history`` must be the reference mesh's: one entry per cell, mapping onto
     its corners (else a division check would blame the refinement)."""
-    from .stable import HISTORY_RTOL, _history_mismatch
+    from .stable.formulation import HISTORY_RTOL, _history_mismatch
 
     if ref_topo is None:
         raise InvalidMeshError("history describes the reference mesh: pass reference= with it")

@@ -252,7 +252,7 @@ def test_jobs_all_run_and_the_first_failure_in_order_is_raised():
 
 
 def test_parallel_auto_needs_a_large_graph_and_two_cores(monkeypatch):
-    import fem_adapt.stable as stable
+    import fem_adapt.stable.search as stable
 
     _, _, problem = _two_fronts(10, 0.3, 1.5)
     monkeypatch.setattr(tjoin, "_LARGE_COMPONENT", 20)
@@ -270,7 +270,7 @@ def test_the_loop_starts_the_worker_a_round_ahead(monkeypatch):
     """stable_refiner warms the worker once the refined mesh is large enough
     for the next round's search to use it (its import overlaps the FE solve)."""
     import fem_adapt.matchworker as matchworker
-    import fem_adapt.stable as stable
+    import fem_adapt.stable.search as stable
     from fem_adapt.adapt import stable_refiner
     from fem_adapt.meshes import grid
 

@@ -136,7 +136,7 @@ def _two_fronts(n: int, radius: float, c: float, centre=(0.4, 0.47), shift=(0.0,
 def test_independent_blocks_are_searched_apart_and_agree_with_the_milp_and_the_joint_search(
     monkeypatch,
 ):
-    import fem_adapt.stable as stable
+    import fem_adapt.stable.search as stable
 
     mesh, history, problem = _two_fronts(10, 0.3, 1.5)
     # Within a block's search the other blocks' multipliers stay as the root left
@@ -184,7 +184,7 @@ def test_independent_blocks_are_searched_apart_and_agree_with_the_milp_and_the_j
 def test_blocks_from_the_matchings_cache_equal_blocks_computed_afresh(monkeypatch):
     """``_blocks`` takes the strip graph's components from the search's
     matching cache when there is one: the same blocks as its own components."""
-    import fem_adapt.stable as stable
+    import fem_adapt.stable.search as stable
 
     _, _, problem = _two_fronts(10, 0.3, 1.5)
     labels = []
@@ -263,7 +263,7 @@ def test_split_blocks_auto_splits_only_a_wide_root_gap_and_is_checked():
 
 
 def test_split_blocks_auto_splits_a_wide_gap_and_needs_the_kept_solvers(monkeypatch):
-    import fem_adapt.stable as stable
+    import fem_adapt.stable.search as stable
 
     _, _, problem = _two_fronts(10, 0.3, 1.5)
     monkeypatch.setattr(stable, "_SPLIT_GAP_UNITS", 1)
@@ -297,7 +297,7 @@ def _circle_front_problem(n: int, c: float, rounds: int, last=None):
 @pytest.mark.parametrize("c", [1.0, 2.0])
 def test_lagrangian_bound_closes_the_gap_of_a_dense_front(c):
     """The plain relaxation breaks the rules and bounds low; the multipliers fix both."""
-    from fem_adapt.stable import _PAIRS, _propagate, _relaxation, _Search
+    from fem_adapt.stable.search import _PAIRS, _propagate, _relaxation, _Search
 
     problem = _circle_front_problem(12, c, 3)
     state = _propagate(problem, problem.state)
@@ -318,7 +318,7 @@ def test_dives_start_from_nodes_that_keep_their_parents_bound(monkeypatch, caplo
     above its parent's (and that is not pruned) dives for an incumbent."""
     import re
 
-    import fem_adapt.stable as stable_module
+    import fem_adapt.stable.search as stable_module
 
     events = []
     plain_dive = stable_module._dive
@@ -361,7 +361,7 @@ def test_dives_start_from_nodes_that_keep_their_parents_bound(monkeypatch, caplo
 def every_component_local(monkeypatch):
     """Every component of 3 nodes or more gets its own solver, so that the searches
     of small instances re-solve near the changes as large rounds do; counts those."""
-    import fem_adapt.stable as stable
+    import fem_adapt.stable.search as stable
     import fem_adapt.tjoin as tjoin
 
     monkeypatch.setattr(tjoin, "_LARGE_COMPONENT", 3)
@@ -396,7 +396,7 @@ def test_local_resolves_keep_the_search_exact(every_component_local, c):
 def test_local_resolves_give_the_optimum_over_rounds(size, rounds, seed):
     """Random multi-round instances, local re-solves everywhere: the same optimum as
     the search without them (which the MIP cross-check above covers)."""
-    import fem_adapt.stable as stable
+    import fem_adapt.stable.search as stable
     import fem_adapt.tjoin as tjoin
 
     rng = np.random.default_rng(seed)
@@ -456,7 +456,7 @@ def _reference_tjoin(g, weight, odd):
 def test_tjoin_session_and_cache_equal_fresh_tjoins(kind):
     """One matching solver under changing weights (quarter steps, removed, negative
     and zero edges) and T gives the optimum every time."""
-    from fem_adapt.stable import _propagate, _Search
+    from fem_adapt.stable.search import _propagate, _Search
     from fem_adapt.tjoin import TJoinCache, TJoinSession
 
     problem = _circle_front_problem(12, 1.0, 3)
@@ -813,7 +813,7 @@ def test_search_nodes_equal_their_own_graphs(c, n, last):
     """Each branch-and-bound node's relaxation, made from the root graph (frozen
     edges removed, opened long edges mandatory, opening edges for lambda pairs),
     has the value of a T-join on the graph built for that node's state alone."""
-    from fem_adapt.stable import FREE, FROZEN, OPEN, _propagate, _relaxation, _Search, _stable_graph
+    from fem_adapt.stable.search import FREE, FROZEN, OPEN, _propagate, _relaxation, _Search, _stable_graph
     from fem_adapt.tjoin import _Unmatchable, min_tjoin
 
     problem = _circle_front_problem(n, c, 3, last)
