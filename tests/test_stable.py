@@ -813,7 +813,15 @@ def test_search_nodes_equal_their_own_graphs(c, n, last):
     """Each branch-and-bound node's relaxation, made from the root graph (frozen
     edges removed, opened long edges mandatory, opening edges for lambda pairs),
     has the value of a T-join on the graph built for that node's state alone."""
-    from fem_adapt.stable.search import FREE, FROZEN, OPEN, _propagate, _relaxation, _Search, _stable_graph
+    from fem_adapt.stable.search import (
+        FREE,
+        FROZEN,
+        OPEN,
+        _propagate,
+        _relaxation,
+        _Search,
+        _stable_graph,
+    )
     from fem_adapt.tjoin import _Unmatchable, min_tjoin
 
     problem = _circle_front_problem(n, c, 3, last)
