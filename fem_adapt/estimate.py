@@ -59,11 +59,15 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from skfem import CellBasis, ElementQuad1, ElementQuad2, ElementVector
 
 from .errors import InvalidProblemError
+
+if TYPE_CHECKING:
+    from solvers.base import FESolution
 
 __all__ = [
     "ESTIMATORS",
@@ -433,8 +437,26 @@ def _flux_boundary(problem, mesh) -> list[tuple[np.ndarray, Callable, np.ndarray
     return [(facets, g, None) for facets, g in problem.neumann(mesh)]
 
 
-def energy_weight(solution) -> np.ndarray:
-    """The problem's ``energy_weight(mesh)`` ``(M,)`` (1 without one), checked positive."""
+def energy_weight(solution: FESolution) -> np.ndarray:
+    """The problem's energy weight per element: ``kappa`` for diffusion, ``E`` for
+    elasticity, so that the estimators measure the energy norm of the error.
+
+    Parameters
+    ----------
+    solution : solvers.base.FESolution
+        Its ``problem.energy_weight(mesh)``, if the problem has one, on its
+        ``basis.mesh``.
+
+    Returns
+    -------
+    (M,) float array
+        Positive and finite; ones for a problem without ``energy_weight``.
+
+    Raises
+    ------
+    InvalidProblemError
+        The problem's values are of the wrong shape, not finite or not positive.
+    """
     problem = _problem(solution)
     mesh = solution.basis.mesh
     m = mesh.t.shape[1]
@@ -595,17 +617,28 @@ def _degree(basis) -> int:
 # ---------------------------------------------------------------------------
 
 
-def residual_estimator(solution) -> Indicators:
+def residual_estimator(solution: FESolution) -> Indicators:
     """Residual estimator: element residuals plus flux jumps (module docstring).
 
     Parameters
     ----------
-    solution : FESolution
+    solution : solvers.base.FESolution
+        A discrete solution: ``problem``, ``basis`` (a scikit-fem ``CellBasis``
+        of ``ElementQuad1``, ``ElementQuad2`` or a vector of them, on a
+        ``MeshQuad1``) and ``u`` (one value per DOF).
         ``solution.problem`` provides ``flux``, ``residual`` and ``neumann``.
 
     Returns
     -------
     Indicators
+        Per element: ``eta`` (M,) and its split over the two reference
+        directions, ``directional`` (2, M).
+
+    Raises
+    ------
+    InvalidProblemError
+        ``u`` of the wrong length or not finite, an element the estimators do
+        not support, or one other than the problem's (:func:`_check_solution`).
     """
     _check_solution(solution)
     p = _degree(solution.basis)
@@ -613,8 +646,31 @@ def residual_estimator(solution) -> Indicators:
     return _indicators(jumps + _split_like(_residual_terms(solution, p), jumps), "residual")
 
 
-def kelly_estimator(solution) -> Indicators:
-    """Kelly estimator: the flux jump (and Neumann residual) terms only."""
+def kelly_estimator(solution: FESolution) -> Indicators:
+    """Kelly estimator: the flux jump (and Neumann residual) terms only.
+
+    The residual estimator without its element residuals: no second
+    derivatives, so cheaper, and for Q2 an indicator rather than an estimate
+    (module docstring).
+
+    Parameters
+    ----------
+    solution : solvers.base.FESolution
+        A discrete solution: ``problem``, ``basis`` (a scikit-fem ``CellBasis``
+        of ``ElementQuad1``, ``ElementQuad2`` or a vector of them, on a
+        ``MeshQuad1``) and ``u`` (one value per DOF).
+
+    Returns
+    -------
+    Indicators
+        ``eta`` (M,) and ``directional`` (2, M).
+
+    Raises
+    ------
+    InvalidProblemError
+        ``u`` of the wrong length or not finite, an element the estimators do
+        not support, or one other than the problem's (:func:`_check_solution`).
+    """
     _check_solution(solution)
     return _indicators(_jump_terms(solution, _degree(solution.basis)), "kelly")
 
@@ -648,13 +704,32 @@ def _recovered_flux(solution) -> tuple[list[np.ndarray], CellBasis]:
     return recovered, scalar
 
 
-def zz_estimator(solution) -> Indicators:
+def zz_estimator(solution: FESolution) -> Indicators:
     """Zienkiewicz-Zhu recovery estimator ``||G - flux(u_h)||_K``.
 
     The directional split projects the pointwise error ``e = G - flux`` on the
     unit tangents ``a_d`` of the reference directions, ``|e a_d|^2``, and
     rescales both parts so that they sum to ``eta_K^2`` (on skewed cells the
     projections are not orthogonal).
+
+    Parameters
+    ----------
+    solution : solvers.base.FESolution
+        A discrete solution: ``problem``, ``basis`` (a scikit-fem ``CellBasis``
+        of ``ElementQuad1``, ``ElementQuad2`` or a vector of them, on a
+        ``MeshQuad1``) and ``u`` (one value per DOF).
+        ``solution.problem`` provides ``flux``.
+
+    Returns
+    -------
+    Indicators
+        ``eta`` (M,) and ``directional`` (2, M).
+
+    Raises
+    ------
+    InvalidProblemError
+        ``u`` of the wrong length or not finite, an element the estimators do
+        not support, or one other than the problem's (:func:`_check_solution`).
     """
     _check_solution(solution)
     problem = _problem(solution)
@@ -684,8 +759,29 @@ ESTIMATORS: dict[str, Callable] = {
 """Estimators by name."""
 
 
-def estimate(solution, method: str = "residual") -> Indicators:
-    """Run the estimator called ``method`` (a key of :data:`ESTIMATORS`)."""
+def estimate(solution: FESolution, method: str = "residual") -> Indicators:
+    """Run the estimator called ``method`` (a key of :data:`ESTIMATORS`).
+
+    Parameters
+    ----------
+    solution : solvers.base.FESolution
+        A discrete solution: ``problem``, ``basis`` (a scikit-fem ``CellBasis``
+        of ``ElementQuad1``, ``ElementQuad2`` or a vector of them, on a
+        ``MeshQuad1``) and ``u`` (one value per DOF).
+    method : {"residual", "kelly", "zz"}
+        The estimator (module docstring).
+
+    Returns
+    -------
+    Indicators
+        ``eta`` (M,) and ``directional`` (2, M).
+
+    Raises
+    ------
+    InvalidProblemError
+        An unknown ``method``, or an input the estimator refuses (see
+        :func:`residual_estimator`).
+    """
     if method not in ESTIMATORS:
         raise InvalidProblemError(f"estimator must be one of {sorted(ESTIMATORS)}, got {method!r}")
     return ESTIMATORS[method](solution)
@@ -696,12 +792,32 @@ def estimate(solution, method: str = "residual") -> Indicators:
 # ---------------------------------------------------------------------------
 
 
-def edge_flux(solution) -> np.ndarray:
-    """Integrated normal flux magnitude across every edge, ``int_E |flux . n| ds``, ``(E,)``.
+def edge_flux(solution: FESolution) -> np.ndarray:
+    """Integrated normal flux magnitude across every edge, ``int_E |flux . n| ds``.
 
     For elasticity that is the integrated traction ``int_E |sigma n| ds``, the
     quantity the paper thresholds in its roof example (Figure 12). Interior
-    edges average the two sides. Indexed like ``mesh.facets``.
+    edges average the two sides.
+
+    Parameters
+    ----------
+    solution : solvers.base.FESolution
+        A discrete solution: ``problem``, ``basis`` (a scikit-fem ``CellBasis``
+        of ``ElementQuad1``, ``ElementQuad2`` or a vector of them, on a
+        ``MeshQuad1``) and ``u`` (one value per DOF).
+        ``solution.problem`` provides ``flux``.
+
+    Returns
+    -------
+    (E,) float array
+        One value per edge, indexed like ``mesh.facets``; threshold it with
+        :func:`fem_adapt.mark.edges_above` for the set S.
+
+    Raises
+    ------
+    InvalidProblemError
+        ``u`` of the wrong length or not finite, an element the estimators do
+        not support, or one other than the problem's (:func:`_check_solution`).
     """
     _check_solution(solution)
     problem = _problem(solution)

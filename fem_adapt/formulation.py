@@ -22,15 +22,18 @@ split sides set two indicators and so cost twice).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal, Union
 
 import numpy as np
 
 from .errors import InfeasibleRefinementError, InvalidProblemError, _preview
 from .topology import QuadTopology, quad_topology
 from .validate import _check_folds
+
+if TYPE_CHECKING:
+    from skfem import MeshQuad1
 
 __all__ = [
     "RefinementProblem",
@@ -44,8 +47,14 @@ __all__ = [
 
 Scheme = Literal["simple", "three"]
 
+#: What the refinement functions take as a mesh: a scikit-fem ``MeshQuad1``, a
+#: ``(p, t)`` pair of (2, N) points and (4, M) cells, or a :class:`QuadTopology`.
+MeshLike = Union["MeshQuad1", tuple[np.ndarray, np.ndarray], QuadTopology]
+#: An edge set: edge indices (as ``mesh.facets`` numbers them) or an (E,) bool mask.
+EdgeSet = np.ndarray | Sequence[int]
 
-def as_topology(mesh) -> QuadTopology:
+
+def as_topology(mesh: MeshLike) -> QuadTopology:
     """Topology of a ``MeshQuad1``, a ``(p, t)`` pair or a :class:`QuadTopology`.
 
     Meshes and pairs are checked (:func:`~fem_adapt.topology.check_quad_mesh`, and
@@ -237,11 +246,11 @@ def _y_costs(topo: QuadTopology, c) -> np.ndarray:
 
 
 def formulate(
-    mesh,
-    split,
+    mesh: MeshLike,
+    split: EdgeSet,
     *,
     c: float | np.ndarray = 1.0,
-    forbid=None,
+    forbid: EdgeSet | None = None,
     no_y: np.ndarray | None = None,
     scheme: Scheme = "simple",
 ) -> RefinementProblem:
@@ -259,6 +268,11 @@ def formulate(
     no_y : (M,) bool mask or face indices, optional
         Faces where no y-configuration may go.
     scheme : {"simple", "three"}
+
+    Returns
+    -------
+    RefinementProblem
+        The checked problem on the mesh's topology, for :func:`fem_adapt.solve.solve`.
 
     Raises
     ------

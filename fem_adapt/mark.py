@@ -22,10 +22,16 @@ direction ``d`` (see :mod:`fem_adapt.estimate`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import InvalidProblemError
+
+if TYPE_CHECKING:
+    from skfem import MeshQuad1
+
+    from .estimate import Indicators
 
 __all__ = [
     "MARKINGS",
@@ -120,7 +126,24 @@ def doerfler(eta: np.ndarray, theta: float = 0.5) -> np.ndarray:
 
 
 def maximum(eta: np.ndarray, theta: float = 0.5) -> np.ndarray:
-    """Maximum marking: ``eta_K >= theta * max(eta)`` (nothing when all are zero)."""
+    """Maximum marking: ``eta_K >= theta * max(eta)`` (nothing when all are zero).
+
+    Parameters
+    ----------
+    eta : (M,) float array
+        Finite, ``>= 0``.
+    theta : float in (0, 1]
+        The fraction of the largest indicator an element must reach.
+
+    Returns
+    -------
+    (M,) bool array
+
+    Raises
+    ------
+    InvalidProblemError
+        ``eta`` not one-dimensional, not finite or negative; ``theta`` outside (0, 1].
+    """
     eta = _eta(eta)
     theta = _theta(theta)
     top = float(eta.max(initial=0.0))
@@ -130,7 +153,7 @@ def maximum(eta: np.ndarray, theta: float = 0.5) -> np.ndarray:
 
 
 def element_edges(
-    mesh,
+    mesh: MeshQuad1,
     elements: np.ndarray,
     directional: np.ndarray | None = None,
     *,
@@ -159,6 +182,13 @@ def element_edges(
     edges : (E,) bool array
     direction : (M,) int8 array
         -1 unmarked, 0 or 1 one direction, 2 both.
+
+    Raises
+    ------
+    InvalidProblemError
+        A mesh that is not a quad mesh, ``elements`` or ``directional`` of the
+        wrong shape, directional indicators not finite or negative (naming the
+        element), ``ratio < 1``.
     """
     t2f = getattr(mesh, "t2f", None)
     if t2f is None or np.shape(t2f)[0] != 4:
@@ -203,16 +233,44 @@ def element_edges(
 
 
 def edges_above(values: np.ndarray, threshold: float) -> np.ndarray:
-    """Edges whose quantity exceeds ``threshold`` (``values`` indexed like ``mesh.facets``)."""
+    """Edges whose quantity exceeds ``threshold``: the set S from an edge quantity,
+    such as the integrated traction of :func:`fem_adapt.estimate.edge_flux`
+    (the paper's roof example, Figure 12).
+
+    Parameters
+    ----------
+    values : (E,) float array
+        Indexed like ``mesh.facets``.
+    threshold : float
+
+    Returns
+    -------
+    (E,) bool array
+        ``values > threshold``.
+
+    Raises
+    ------
+    InvalidProblemError
+        ``values`` not one-dimensional or with a NaN (naming the edge), or a NaN
+        ``threshold``: NaN is above no threshold, so its edges would silently
+        stay unsplit.
+    """
     values = np.asarray(values, dtype=np.float64)
     if values.ndim != 1:
         raise InvalidProblemError(f"edge values must have shape (E,), got {values.shape}")
+    bad = np.flatnonzero(np.isnan(values))
+    if bad.size:
+        raise InvalidProblemError(
+            f"edge values must not be NaN: edge {bad[0]} is NaN ({bad.size} such edges)"
+        )
+    if np.isnan(threshold):
+        raise InvalidProblemError("the edge threshold is NaN")
     return values > threshold
 
 
 def mark(
-    mesh,
-    indicators,
+    mesh: MeshQuad1,
+    indicators: Indicators,
     *,
     strategy: str = "doerfler",
     theta: float = 0.5,
@@ -235,6 +293,14 @@ def mark(
     Returns
     -------
     Marking
+        The marked elements (M,), the edge set S (E,) and each element's
+        direction (M,).
+
+    Raises
+    ------
+    InvalidProblemError
+        Indicators of the wrong length, not finite or negative; an unknown
+        ``strategy``; ``theta`` outside (0, 1]; and as :func:`element_edges`.
     """
     m = mesh.t.shape[1]
     eta = _eta(indicators.eta)

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import csr_matrix
@@ -45,6 +46,12 @@ from skfem.assembly import Dofs
 from .errors import InvalidProblemError
 from .estimate import reference_basis
 from .templates import Y_TEMPLATES
+
+if TYPE_CHECKING:
+    from skfem import CellBasis
+
+    from .stable import StableRefinedMesh
+    from .templates import RefinedMesh
 
 __all__ = ["TransferPlan", "transfer_plan", "NESTED_TEMPLATES"]
 
@@ -81,6 +88,9 @@ class TransferPlan:
 
     @cached_property
     def nested(self) -> np.ndarray:
+        """(M',) bool array: the children on which the transfer is exact (each lies
+        on its parent's bilinear map, so the old field restricted to it is in the
+        new space)."""
         mesh_old, mesh_new, parent, local, by_template = self._nested_from
         out = _on_parent_map(mesh_old.p[:, mesh_old.t], mesh_new, parent, local, by_template)
         out.setflags(write=False)
@@ -93,7 +103,24 @@ class TransferPlan:
         return (n * self.n_components, m * self.n_components)
 
     def apply(self, u_old: np.ndarray) -> np.ndarray:
-        """Transfer ``u_old`` ``(N_old,)`` or ``(N_old, k)`` to the refined mesh."""
+        """Transfer a field to the refined mesh.
+
+        Parameters
+        ----------
+        u_old : (N_old,) or (N_old, k) array
+            DOF values on the old basis (``k`` fields at once), vector fields
+            interleaved as scikit-fem numbers them.
+
+        Returns
+        -------
+        (N_new,) or (N_new, k) array
+            DOF values on the new basis.
+
+        Raises
+        ------
+        InvalidProblemError
+            ``u_old`` of another length than the old basis's DOFs.
+        """
         u_old = np.asarray(u_old)
         if u_old.ndim not in (1, 2) or u_old.shape[0] != self.shape[1]:
             raise InvalidProblemError(
@@ -312,7 +339,13 @@ def region_candidates(regions, n_faces: int) -> np.ndarray | None:
     return out
 
 
-def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> TransferPlan:
+def transfer_plan(
+    refined: RefinedMesh | StableRefinedMesh,
+    basis_old: CellBasis,
+    basis_new: CellBasis | None = None,
+    *,
+    candidates: np.ndarray | None = None,
+) -> TransferPlan:
     """Build the transfer from ``basis_old`` (on the input mesh) to the refined mesh.
 
     Parameters
@@ -338,6 +371,16 @@ def transfer_plan(refined, basis_old, basis_new=None, *, candidates=None) -> Tra
     Returns
     -------
     TransferPlan
+        The sparse map, applied with :meth:`TransferPlan.apply`.
+
+    Raises
+    ------
+    InvalidProblemError
+        A refinement without parent maps, or whose ``parent`` / ``local`` do not
+        match its mesh; an old basis on another mesh than the refined one (its
+        vertices must come first, unmoved); ``basis_new`` with another element
+        or on another mesh; ``candidates`` of the wrong shape; a new DOF that no
+        candidate cell holds (naming the DOF, its point and its cell).
     """
     if getattr(refined, "local", None) is None and hasattr(refined, "refined"):
         refined = refined.refined  # a StableRefinedMesh

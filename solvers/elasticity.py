@@ -51,7 +51,28 @@ def _load(v, w):
 
 
 def lame(e: np.ndarray | float, nu: float, plane: str) -> tuple[np.ndarray, np.ndarray]:
-    """Lame parameters ``(lam, mu)`` of a plane problem."""
+    """Lame parameters ``(lam, mu)`` of a plane problem.
+
+    Parameters
+    ----------
+    e : float or (M,) float array
+        Young's modulus.
+    nu : float
+        Poisson's ratio.
+    plane : {"stress", "strain"}
+        Plane stress uses scikit-fem's ``plane_stress(E, nu)``, which already
+        returns Lame parameters (passing them on to ``lame_parameters`` would
+        be wrong); plane strain uses ``lame_parameters(E, nu)``.
+
+    Returns
+    -------
+    lam, mu : float or (M,) float array
+
+    Raises
+    ------
+    InvalidProblemError
+        An unknown ``plane``.
+    """
     if plane == "stress":
         return plane_stress(e, nu)
     if plane == "strain":
@@ -104,16 +125,32 @@ class Elasticity:
             raise InvalidProblemError("supports must name at least one boundary")
 
     def skfem_element(self) -> Element:
+        """``ElementVector`` of ``ElementQuad1()`` or ``ElementQuad2()``."""
         return lagrange_element(self.element, vector=True)
 
     def parameters(self, mesh: MeshQuad1) -> tuple[np.ndarray, np.ndarray]:
-        """``(lam, mu)`` per element, each ``(M,)``."""
+        """``(lam, mu)`` per element, each ``(M,)``, from ``E``, ``nu`` and ``plane``.
+
+        Raises
+        ------
+        InvalidProblemError
+            A non-positive ``E`` (or one of the wrong shape, see
+            :data:`solvers.base.Coefficient`).
+        """
         e = element_coefficient(mesh, self.E, "E")
         if np.any(e <= 0):
             raise InvalidProblemError(f"E must be > 0, got min {e.min():g}")
         return lame(e, self.nu, self.plane)
 
     def neumann(self, mesh: MeshQuad1) -> list[tuple[np.ndarray, Callable]]:
+        """``(facets, g)`` per entry of ``traction``: the named boundary's facets and
+        ``g(x) -> sigma n`` (2, ...).
+
+        Raises
+        ------
+        InvalidProblemError
+            A name that is not one of ``mesh.boundaries``.
+        """
         out = []
         for name, g in self.traction.items():
             facets = boundary_facets(mesh, (name,), "traction")
@@ -121,6 +158,26 @@ class Elasticity:
         return out
 
     def solve(self, mesh: MeshQuad1) -> FESolution:
+        """Assemble and solve on ``mesh`` (supported DOFs condensed out).
+
+        Parameters
+        ----------
+        mesh : skfem.MeshQuad1
+
+        Returns
+        -------
+        FESolution
+            ``u`` (DOFs interleaved as scikit-fem numbers vector fields) on a
+            ``CellBasis`` of ``ElementVector``, the wall time and the DOF counts.
+
+        Raises
+        ------
+        InvalidProblemError
+            Bad data (a non-positive ``E``, a boundary name the mesh lacks, data
+            of the wrong shape) or supports that fix no DOF.
+        SolveError
+            The linear solve failed or gave non-finite values.
+        """
         with Timer() as timer:
             basis = CellBasis(mesh, self.skfem_element())
             nq = basis.X.shape[1]
@@ -213,7 +270,16 @@ class Elasticity:
 
     flux = stress
 
-    def residual(self, mesh, tind, x, grad, hess):
+    def residual(
+        self,
+        mesh: MeshQuad1,
+        tind: np.ndarray,
+        x: np.ndarray,
+        grad: np.ndarray,
+        hess: np.ndarray,
+    ) -> np.ndarray:
+        """``f + div(sigma(u))`` (2, n, q) at points ``x`` (2, n, q) of elements
+        ``tind`` (n,), from the components' Hessians ``hess`` (2, 2, 2, n, q)."""
         lam, mu = self.parameters(mesh)
         lam, mu = lam[tind][:, None], mu[tind][:, None]
         f = evaluate_data(self.body_force, x, x.shape, "body_force")

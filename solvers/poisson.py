@@ -87,6 +87,7 @@ class Poisson:
     # -- the FEProblem protocol ---------------------------------------------
 
     def skfem_element(self) -> Element:
+        """``ElementQuad1()`` or ``ElementQuad2()``, as ``element`` names it."""
         return lagrange_element(self.element)
 
     def coefficient(self, mesh: MeshQuad1) -> np.ndarray:
@@ -97,6 +98,14 @@ class Poisson:
         return kappa
 
     def neumann(self, mesh: MeshQuad1) -> list[tuple[np.ndarray, Callable]]:
+        """``(facets, g)`` per entry of ``neumann_data``: the named boundary's
+        facets and ``g(x) -> kappa du/dn``.
+
+        Raises
+        ------
+        InvalidProblemError
+            A name that is not one of ``mesh.boundaries``.
+        """
         out = []
         for name, g in self.neumann_data.items():
             facets = boundary_facets(mesh, (name,), "neumann_data")
@@ -119,6 +128,25 @@ class Poisson:
         return self.coefficient(mesh)
 
     def solve(self, mesh: MeshQuad1) -> FESolution:
+        """Assemble and solve on ``mesh`` (Dirichlet DOFs condensed out).
+
+        Parameters
+        ----------
+        mesh : skfem.MeshQuad1
+
+        Returns
+        -------
+        FESolution
+            ``u`` on a ``CellBasis`` of ``element``, the wall time and the DOF counts.
+
+        Raises
+        ------
+        InvalidProblemError
+            Bad data (a non-positive ``kappa``, a boundary name the mesh lacks,
+            data of the wrong shape) or no Dirichlet DOF (pure Neumann).
+        SolveError
+            The linear solve failed or gave non-finite values.
+        """
         with Timer() as timer:
             basis = CellBasis(mesh, self.skfem_element())
             nq = basis.X.shape[1]
@@ -146,9 +174,19 @@ class Poisson:
         )
 
     def flux(self, mesh: MeshQuad1, tind: np.ndarray, grad: np.ndarray) -> np.ndarray:
+        """``kappa grad u`` on elements ``tind`` (n,), from ``grad`` (2, n, q)."""
         return self.coefficient(mesh)[tind][:, None] * grad
 
-    def residual(self, mesh, tind, x, grad, hess):
+    def residual(
+        self,
+        mesh: MeshQuad1,
+        tind: np.ndarray,
+        x: np.ndarray,
+        grad: np.ndarray,
+        hess: np.ndarray,
+    ) -> np.ndarray:
+        """``f + div(kappa grad u)`` (n, q) at points ``x`` (2, n, q) of elements
+        ``tind`` (n,), from the Hessian ``hess`` (2, 2, n, q)."""
         kappa = self.coefficient(mesh)[tind][:, None]
         f = evaluate_data(self.source, x, x.shape[1:], "source")
         # kappa is constant on each element, so div(kappa grad u) = kappa laplace(u).

@@ -180,3 +180,14 @@ def test_threshold_on_edge_flux():
     assert values[split].min() > 0.3 >= values[~split].max()
     with pytest.raises(InvalidProblemError, match="shape"):
         edges_above(np.ones((2, 2)), 0.0)
+
+
+def test_edges_above_refuses_nan_values_and_thresholds():
+    # NaN compares False, so its edge would silently stay out of S.
+    values = np.array([0.1, np.nan, 2.0, np.nan])
+    with pytest.raises(InvalidProblemError, match=r"edge 1 is NaN \(2 such edges\)"):
+        edges_above(values, 0.5)
+    with pytest.raises(InvalidProblemError, match="threshold is NaN"):
+        edges_above(np.array([0.1, 2.0]), float("nan"))
+    # Infinite values are ordered and stay allowed.
+    assert edges_above(np.array([np.inf, -np.inf, 1.0]), 0.5).tolist() == [True, False, True]

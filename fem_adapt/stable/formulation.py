@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import warnings
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,8 @@ from ..errors import (
     _preview,
 )
 from ..formulation import (
+    EdgeSet,
+    MeshLike,
     RefinementProblem,
     _index_mask,
     cost_array,
@@ -26,6 +29,9 @@ from ..formulation import (
 )
 from ..solution import relative_gap, solution_summary
 from ..topology import QuadTopology
+
+if TYPE_CHECKING:
+    from ..templates import MeshHistory
 from .regions import (
     DIAG,
     FREE,
@@ -241,13 +247,13 @@ def _grid_param(param: np.ndarray, regions: YRegions, t: np.ndarray) -> np.ndarr
 
 
 def formulate_stable(
-    mesh,
-    split,
+    mesh: MeshLike,
+    split: EdgeSet,
     *,
     c: float | np.ndarray = 1.0,
-    forbid=None,
-    no_y=None,
-    history=None,
+    forbid: EdgeSet | None = None,
+    no_y: np.ndarray | None = None,
+    history: MeshHistory | None = None,
     regions: YRegions | None = None,
     check_history: bool = True,
 ) -> StableProblem:
@@ -270,6 +276,12 @@ def formulate_stable(
         The adaptive loop turns it off for the histories it made itself (the
         previous round's ``apply_stable``, or a saved state it checked when it
         loaded it); the face count and the regions are always checked.
+
+    Returns
+    -------
+    StableProblem
+        The simple problem on the mesh (``base``), the regions with their nine
+        edges, costs and forced states, for :func:`~fem_adapt.stable.solve_stable`.
 
     Raises
     ------
@@ -427,7 +439,34 @@ def _grid_bits(problem: StableProblem, split: np.ndarray, x: np.ndarray) -> np.n
 def evaluate_stable(
     problem: StableProblem, split: np.ndarray, opened: np.ndarray, x: np.ndarray
 ) -> tuple[float, int]:
-    """Objective and y count of a stable refinement; raises if it breaks a rule."""
+    """Objective and y count of a stable refinement, recomputed from its parts
+    (independently of the solver that found it).
+
+    Parameters
+    ----------
+    problem : StableProblem
+    split : (E,) bool array
+        Current edges split (opened regions' long edges included).
+    opened : (R,) bool array
+        The regions opened.
+    x : (R,) bool array
+        Whether each opened region's grid splits its two new inner edges.
+
+    Returns
+    -------
+    objective : float
+        Splits plus y penalties, minus the credit of each opened region.
+    n_y : int
+        y-configurations, outside regions and in opened grids.
+
+    Raises
+    ------
+    InvalidProblemError
+        The refinement breaks a rule: a mandatory edge unsplit or a forbidden
+        one split, a face with an odd number of splits, a y where none may go,
+        a frozen region with a split edge, an opened one without both long
+        edges, a region forced open left frozen.
+    """
     base = problem.base
     topo = base.topology
     split = np.asarray(split, dtype=bool)

@@ -40,7 +40,32 @@ def solve_stable_milp(
 
     Variables: ``s_e``, ``t_h`` and parity pairs of the faces outside regions; per
     region ``o`` (opened), ``x`` (grid inner edges), the grid cells' ``t`` and
-    parity pairs. ``gap`` is HiGHS's relative gap tolerance (0: prove the optimum).
+    parity pairs.
+
+    Parameters
+    ----------
+    problem : StableProblem
+        From :func:`~fem_adapt.stable.formulate_stable`.
+    time_limit : float
+        Seconds HiGHS may take; on the limit its incumbent comes back with
+        ``optimal=False`` and HiGHS's bound.
+    gap : float
+        HiGHS's relative gap tolerance in [0, 1) (0: prove the optimum).
+
+    Returns
+    -------
+    StableSolution
+        With ``solver="milp"``, HiGHS's bound and node count, and its status in
+        ``info``.
+
+    Raises
+    ------
+    InvalidProblemError
+        A ``time_limit`` or ``gap`` out of range.
+    InfeasibleRefinementError
+        HiGHS proved the problem infeasible.
+    SolverError
+        HiGHS found no refinement within the time limit.
     """
     time_limit = _check_time_limit(time_limit)
     gap = _check_gap(gap)

@@ -1057,6 +1057,16 @@ def solve_stable_tjoin(
         grid of 1/16 (then 1/256), each solved exactly, which proves the optimum
         when both agree (:mod:`fem_adapt.costgrid`); ``info["bracket_grid"]``
         says which grid did.
+
+    Raises
+    ------
+    InvalidProblemError
+        An option out of range, naming it and its value.
+    InfeasibleRefinementError
+        No stable refinement satisfies the mandatory and forbidden edges (or the
+        regions' forced states contradict each other).
+    SolverError
+        A limit came before any refinement was found.
     """
     for name, value, least in (
         ("node_limit", node_limit, 1),
@@ -1523,7 +1533,32 @@ def solve_stable(
 ) -> StableSolution:
     """Solve a stable problem: ``auto``/``tjoin`` (exact, fast) or ``milp`` (reference).
 
-    ``gap``: relative optimality tolerance (0, the default: prove the optimum).
+    Parameters
+    ----------
+    problem : StableProblem
+        From :func:`~fem_adapt.stable.formulate_stable`.
+    method : {"auto", "tjoin", "milp"}
+        ``auto`` and ``tjoin``: :func:`solve_stable_tjoin`; ``milp``:
+        :func:`~fem_adapt.stable.solve_stable_milp` (HiGHS).
+    time_limit : float
+        Seconds; on the limit the incumbent comes back with ``optimal=False``.
+    gap : float
+        Relative optimality tolerance in [0, 1) (0, the default: prove the optimum).
+
+    Returns
+    -------
+    StableSolution
+        The split edges, opened regions and grid edges, with objective, bound
+        and branch-and-bound nodes.
+
+    Raises
+    ------
+    InvalidProblemError
+        An unknown ``method``, or a ``time_limit`` or ``gap`` out of range.
+    InfeasibleRefinementError
+        No stable refinement satisfies the mandatory and forbidden edges.
+    SolverError
+        The limit came before any refinement was found.
     """
     if method in ("auto", "tjoin"):
         return solve_stable_tjoin(problem, time_limit=time_limit, gap=gap)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -14,9 +15,7 @@ from ..errors import (
     _check_gap,
     _require_mesh,
 )
-from ..formulation import (
-    RefinementProblem,
-)
+from ..formulation import EdgeSet, RefinementProblem
 from ..topology import QuadTopology
 from ..transfer import _pull_back
 from .formulation import StableSolution, _grid_param, formulate_stable
@@ -32,6 +31,11 @@ from .regions import (
     regions_from_labels,
 )
 from .search import solve_stable
+
+if TYPE_CHECKING:
+    from skfem import MeshQuad1
+
+    from ..templates import MeshHistory, RefinedMesh
 
 log = logging.getLogger(__name__)
 
@@ -55,15 +59,17 @@ class StableRefinedMesh:
         input of the next stable round.
     """
 
-    refined: object
+    refined: RefinedMesh
     regions: YRegions
 
     @property
-    def mesh(self):
+    def mesh(self) -> MeshQuad1:
+        """The refined mesh (``refined.mesh``)."""
         return self.refined.mesh
 
     @property
-    def history(self):
+    def history(self) -> MeshHistory:
+        """The refined mesh's history (``refined.history``), for the next round."""
         return self.refined.history
 
 
@@ -100,7 +106,9 @@ def _plain_solution(topo: QuadTopology, split: np.ndarray):
     )
 
 
-def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefinedMesh:
+def apply_stable(
+    mesh: MeshQuad1, solution: StableSolution, *, history: MeshHistory | None = None
+) -> StableRefinedMesh:
     """Refine with a stable solution: open regions become their parent's 2 x 2 grid.
 
     Faces outside opened regions get the ordinary templates; each opened region
@@ -115,6 +123,17 @@ def apply_stable(mesh, solution: StableSolution, *, history=None) -> StableRefin
     solution : StableSolution
     history : MeshHistory, optional
         Of ``mesh``; None when it is the original mesh.
+
+    Returns
+    -------
+    StableRefinedMesh
+        The refined mesh with its parent map, history and template codes
+        (``refined``) and every y-region of the output (``regions``).
+
+    Raises
+    ------
+    InvalidProblemError
+        ``mesh`` not a MeshQuad1, or not the mesh the solution was formulated on.
     """
     from skfem import MeshQuad1
 
@@ -299,14 +318,14 @@ def quad_topology_unchecked(p, t):
 
 
 def refine_stable(
-    mesh,
-    split,
+    mesh: MeshQuad1,
+    split: EdgeSet,
     *,
     c: float | np.ndarray = 1.0,
-    history=None,
+    history: MeshHistory | None = None,
     regions: YRegions | None = None,
-    forbid=None,
-    no_y=None,
+    forbid: EdgeSet | None = None,
+    no_y: np.ndarray | None = None,
     method: str = "auto",
     time_limit: float = 60.0,
     topology: QuadTopology | None = None,
