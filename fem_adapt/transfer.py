@@ -175,13 +175,27 @@ def _bilinear_weights(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
     return ((1 - a) * (1 - b), a * (1 - b), a * b, (1 - a) * b)
 
 
+def _corner_sum(corners: np.ndarray, w) -> np.ndarray:
+    """``sum_j w[j] * corners[..., j, :]``: corners (2, 4, N), or (4, N) for one
+    coordinate, against four weights of shape (N,) (a point of the bilinear map,
+    or one of its derivatives). Term by term: an einsum over the corners' axis
+    was several times slower on these shapes."""
+    return (
+        corners[..., 0, :] * w[0]
+        + corners[..., 1, :] * w[1]
+        + corners[..., 2, :] * w[2]
+        + corners[..., 3, :] * w[3]
+    )
+
+
 def _dof_points(mesh, cells: np.ndarray, local_dof: np.ndarray, table: np.ndarray) -> np.ndarray:
     """Points of local DOFs ``local_dof`` of ``cells``: ``sum_j table[local_dof, j] * corner_j``.
 
     table (n_local, 4): the bilinear weights of each local DOF's reference
     location. A vertex DOF is its corner itself: one gather from the mesh's
     points instead of four (they come in random order, a cache miss each).
-    Returns (2, n).
+    The others gather and add corner by corner, without the (2, 4, n) corners
+    that :func:`_corner_sum` takes. Returns (2, n).
     """
     at_corner = (np.count_nonzero(table, axis=1) == 1) & (table.max(axis=1) == 1.0)
     vertex = at_corner[local_dof]
@@ -208,14 +222,9 @@ def _bilinear_map(corners: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.n
     w = _bilinear_weights(a, b)
     da = (-(1 - b), 1 - b, b, -b)
     db = (-(1 - a), -a, a, 1 - a)
-    x = sum(corners[:, j] * w[j] for j in range(4))
-    jac = np.stack(
-        [
-            sum(corners[:, j] * da[j] for j in range(4)),
-            sum(corners[:, j] * db[j] for j in range(4)),
-        ],
-        axis=1,
-    )  # (2, 2, N): jac[i, k] = d x_i / d xi_k
+    x = _corner_sum(corners, w)
+    # (2, 2, N): jac[i, k] = d x_i / d xi_k
+    jac = np.stack([_corner_sum(corners, da), _corner_sum(corners, db)], axis=1)
     return x, jac
 
 
@@ -232,10 +241,7 @@ def _pull_back(
     scale = float(np.abs(target).max(initial=1.0))
     xi = xi.copy()
     # Most points sit exactly where the template puts them: iterate on the rest only.
-    w = _bilinear_weights(*xi)
-    r = target - (
-        corners[:, 0] * w[0] + corners[:, 1] * w[1] + corners[:, 2] * w[2] + corners[:, 3] * w[3]
-    )
+    r = target - _corner_sum(corners, _bilinear_weights(*xi))
     np.abs(r, out=r)
     active = np.flatnonzero(np.maximum(r[0], r[1]) > 1e-15 * scale)
     for _ in range(iterations):
@@ -306,8 +312,8 @@ def _on_parent_map(corners_old: np.ndarray, mesh_new, parent, local, candidate) 
         t_new = mesh_new.t[:, kids]
         miss = np.zeros(kids.size)
         for d in range(2):
-            x = corners_old[d][:, cells]  # (4, n): the parent's corners
-            mapped = x[0] * w[0] + x[1] * w[1] + x[2] * w[2] + x[3] * w[3]
+            # (4, n): the parent's corners, one coordinate
+            mapped = _corner_sum(corners_old[d][:, cells], w)
             off = np.abs(mapped - mesh_new.p[d][t_new])
             for k in range(4):  # the child's corners: rows, cheaper than a reduction
                 np.maximum(miss, off[k], out=miss)
