@@ -67,7 +67,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FemAdaptError, InvalidMeshError, InvalidProblemError
+from .errors import FemAdaptError, InvalidMeshError, InvalidProblemError, _check_gap
 from .topology import QuadTopology, quad_topology
 
 __all__ = ["main", "build_parser"]
@@ -137,13 +137,11 @@ def _positive(text: str) -> float:
 
 
 def _relative_gap(text: str) -> float:
+    # The library's own range test (_check_gap), with argparse's message.
     try:
-        value = _non_negative(text)
-    except argparse.ArgumentTypeError:
-        value = -1.0
-    if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
-    return value
+        return _check_gap(float(text))
+    except (ValueError, InvalidProblemError):
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
