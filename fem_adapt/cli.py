@@ -68,7 +68,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FemAdaptError, InvalidMeshError, InvalidProblemError, _check_gap
-from .topology import QuadTopology, quad_topology
+from .topology import QuadTopology, check_resolution, quad_topology
 
 __all__ = ["main", "build_parser"]
 
@@ -731,6 +731,13 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     try:
         for k in range(1, args.rounds + 1):
             topo = quad_topology(mesh.p, mesh.t, check=False)  # read_mesh / refine checked it
+            # Cells too thin for their coordinates would split into degenerate children
+            # (a round's output is thinner than its input: checked again each round).
+            try:
+                check_resolution(topo)
+            except InvalidMeshError as err:
+                where = args.input if k == 1 else f"round {k} (the output of round {k - 1})"
+                raise InvalidMeshError(f"{where}: {err}") from None
             split = _mandatory(args, mesh, topo)
             no_y = None
             if args.y_max_aspect is not None:

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Literal, Union
 import numpy as np
 
 from .errors import InfeasibleRefinementError, InvalidProblemError, _preview
-from .topology import QuadTopology, quad_topology
+from .topology import QuadTopology, check_resolution, quad_topology
 from .validate import _check_folds
 
 if TYPE_CHECKING:
@@ -57,8 +57,9 @@ EdgeSet = np.ndarray | Sequence[int]
 def as_topology(mesh: MeshLike) -> QuadTopology:
     """Topology of a ``MeshQuad1``, a ``(p, t)`` pair or a :class:`QuadTopology`.
 
-    Meshes and pairs are checked (:func:`~fem_adapt.topology.check_quad_mesh`, and
-    no hanging vertex); a topology is taken as it is.
+    Meshes and pairs are checked (:func:`~fem_adapt.topology.check_quad_mesh`, no
+    hanging vertex, and :func:`~fem_adapt.topology.check_resolution`); a topology
+    is taken as it is.
     """
     if isinstance(mesh, QuadTopology):
         return mesh
@@ -74,6 +75,7 @@ def as_topology(mesh: MeshLike) -> QuadTopology:
     topo = quad_topology(p, t)
     # A hanging vertex passes the cells' own checks; the refinement would keep it.
     _check_folds(topo)
+    check_resolution(topo)
     return topo
 
 

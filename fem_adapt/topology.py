@@ -21,6 +21,7 @@ __all__ = [
     "QuadTopology",
     "quad_topology",
     "check_quad_mesh",
+    "check_resolution",
     "corner_cross_products",
     "share_facets",
 ]
@@ -47,6 +48,9 @@ def corner_cross_products(p: np.ndarray, t: np.ndarray) -> np.ndarray:
 #: Largest coordinate magnitude accepted: its square, times the few factors of
 #: area and angle computations, stays far below the float range (1.8e308).
 _MAX_COORDINATE = 1e150
+#: Smallest extent of a mesh accepted: squared lengths and areas of its cells stay
+#: far above the smallest normal float (2.2e-308) after many rounds of splits.
+_MIN_EXTENT = 1e-100
 
 
 def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False) -> None:
@@ -64,8 +68,9 @@ def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False)
     InvalidMeshError
         Naming the first offending cells or points: wrong shapes, indices out of
         range, repeated vertices in a cell, unused or duplicate points, cells with
-        mixed-sign corner Jacobians (non-convex or self-intersecting), or cells
-        whose orientation disagrees with the rest of the mesh.
+        mixed-sign corner Jacobians (non-convex or self-intersecting), cells
+        whose orientation disagrees with the rest of the mesh, coordinates
+        beyond 1e150 or a mesh spanning less than 1e-100.
     """
     p = np.asarray(p)
     t = np.asarray(t)
@@ -90,6 +95,14 @@ def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False)
             f"points {_preview(bad)} have coordinates up to {np.abs(p).max():.3g}, expected "
             f"at most {_MAX_COORDINATE:g} in magnitude (products of coordinates would "
             "overflow): rescale the mesh"
+        )
+    extent = float(np.ptp(p, axis=1).max(initial=0.0)) if p.size else 0.0
+    if 0 < extent < _MIN_EXTENT:
+        # Squared lengths and corner Jacobians underflow to zero there: every cell
+        # would look degenerate, far from the cause.
+        raise InvalidMeshError(
+            f"the mesh spans only {extent:.3g}, expected at least {_MIN_EXTENT:g} (squared "
+            "lengths and areas would underflow): rescale the mesh"
         )
     n = p.shape[1]
     out = (t < 0) | (t >= n)
@@ -140,6 +153,54 @@ def check_quad_mesh(p: np.ndarray, t: np.ndarray, *, allow_unused: bool = False)
             f"cells {_preview(cells)} are inverted: their orientation is "
             f"{'counter-clockwise' if ccw[cells[0]] else 'clockwise'}, "
             "opposite to the rest of the mesh"
+        )
+
+
+#: Thinnest cell a refinement accepts, relative to the magnitude of its
+#: coordinates: 2^-44 (5.7e-14), where a split point's rounding (eps |x|) is 0.4%
+#: of the cell's thickness, and 1.2% for its children of a third (which the next
+#: round checks again). Cells of 1e-16 to 3e-16 of their coordinates came out of
+#: the templates inverted or with duplicate points.
+_MIN_RELATIVE_THICKNESS = 2.0**-44
+
+
+def check_resolution(topo: QuadTopology) -> None:
+    """Check that every cell is thick enough, relative to its coordinates, for the
+    points that split it to be represented in double precision.
+
+    Else the templates' output fails its checks far from the cause (inverted
+    children, duplicate points). For a refinement's input only: its output's
+    cells are thinner by design. Near the origin the coordinates are small too,
+    so only :func:`check_quad_mesh`'s bounds on the coordinates apply.
+
+    Parameters
+    ----------
+    topo : QuadTopology
+
+    Raises
+    ------
+    InvalidMeshError
+        Naming the cells thinner than ``2^-44`` times the magnitude of their
+        coordinates, and the thinnest one's thickness.
+    """
+    x, y = topo.p[0][topo.t], topo.p[1][topo.t]  # (4, M)
+    ex, ey = np.roll(x, -1, axis=0) - x, np.roll(y, -1, axis=0) - y  # edge k -> k + 1
+    longest = np.sqrt((ex * ex + ey * ey).max(axis=0))
+    # The smallest corner cross product over the longest edge: a lower bound of the
+    # cell's height (its corner triangles' heights).
+    cross = np.abs(np.roll(ex, 1, axis=0) * ey - ex * np.roll(ey, 1, axis=0)).min(axis=0)
+    thickness = cross / longest
+    magnitude = np.maximum(np.abs(x).max(axis=0), np.abs(y).max(axis=0))
+    thin = thickness < _MIN_RELATIVE_THICKNESS * magnitude
+    if thin.any():
+        cells = np.flatnonzero(thin)
+        c = cells[np.argmin(thickness[cells] / magnitude[cells])]
+        raise InvalidMeshError(
+            f"cells {_preview(cells)} are too thin for their coordinates: cell {c} is "
+            f"{thickness[c]:.3g} thick at coordinates of {magnitude[c]:.3g}, expected at least "
+            f"{_MIN_RELATIVE_THICKNESS:.3g} times the coordinates (its split points would "
+            "not be representable in double precision): move the mesh towards the origin "
+            "or coarsen it there"
         )
 
 

@@ -1063,3 +1063,34 @@ def test_cli_xdmf_input_data_under_another_name_is_protected(tmp_path, capsys):
     code, _, err = run(capsys, "refine", moved, "--split-where", "x>0", "-o", data)
     assert code == 2 and "would overwrite the input's" in err and "data.h5" in err
     assert (tmp_path / "data.h5").read_bytes() == before
+
+
+def _far_mesh(path, base, size: float, offset: float = 1e6):
+    """``base`` (a unit-square mesh) scaled to cells of ``size`` and moved by ``offset``."""
+    n = round(np.sqrt(base.t.shape[1]))
+    p = base.p * (size * n) + offset
+    points = np.vstack([p, np.zeros((1, p.shape[1]))]).T
+    meshio.write(path, meshio.Mesh(points, [("quad", base.t.T)]))
+    return f"x < {offset + size * n / 2!r}"
+
+
+def test_cli_rounds_stop_clearly_where_cells_get_too_thin_for_their_coordinates(tmp_path, capsys):
+    from fem_adapt.meshes import jittered_grid
+
+    out = tmp_path / "out.vtu"
+    # Cells of 1e-14 of their coordinates: the templates' output came out with
+    # degenerate children (an internal error, exit 1, before this check).
+    src = tmp_path / "thin.vtu"
+    where = _far_mesh(src, jittered_grid(6, 6, seed=2), 1e-8)
+    code, _, err = run(capsys, "refine", src, "--split-where", where, "-o", out, "--rounds", "4")
+    assert code == 2 and f"{src}: cells" in err and "too thin for their coordinates" in err
+    # Cells of 1e-13: the first round's pass; its children, about a third as thick,
+    # do not, and the round that would split them again says so.
+    src = tmp_path / "far.vtu"
+    where = _far_mesh(src, grid(6, 6), 1e-7)
+    code, _, err = run(capsys, "refine", src, "--split-where", where, "-o", out, "--rounds", "4")
+    assert code == 2
+    assert "round 2 (the output of round 1): cells" in err and "too thin" in err
+    assert not out.exists() and sorted(tmp_path.iterdir()) == [src, tmp_path / "thin.vtu"]
+    code, _, err = run(capsys, "refine", src, "--split-where", where, "-o", out)
+    assert code == 0 and out.exists()

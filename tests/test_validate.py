@@ -599,3 +599,27 @@ def test_the_loop_builds_each_meshs_topology_once(monkeypatch):
     # Every mesh solved once its topology is built, and the last refined one (not solved).
     kept = [n for n in built if n in sizes or n == result.rows[-1]["refined_elements"]]
     assert sorted(kept) == sorted(set(kept)) and set(sizes) <= set(kept)
+
+
+def test_a_mesh_too_small_for_floats_is_refused_naming_its_extent():
+    from fem_adapt import check_quad_mesh
+
+    mesh = grid(3, 3)
+    with pytest.raises(InvalidMeshError, match=r"spans only 1e-120, expected at least 1e-100"):
+        check_quad_mesh(mesh.p * 1e-120, mesh.t)
+    check_quad_mesh(mesh.p * 1e-90, mesh.t)  # small, and fine
+    # Before: every cell's corner Jacobians underflowed to 0 ("degenerate").
+    with pytest.raises(InvalidMeshError, match="spans only"):
+        formulate(MeshQuad1(mesh.p * 1e-200, mesh.t), [0])
+
+
+def test_cells_too_thin_for_their_coordinates_are_refused_before_the_refinement():
+    from fem_adapt.topology import check_resolution
+
+    mesh = grid(3, 3)
+    far = MeshQuad1(mesh.p * 3e-9 + 1e6, mesh.t)  # cells of 1e-9 at 1e6: 1e-15 of them
+    with pytest.raises(InvalidMeshError, match=r"cells \[0, 1, .*too thin for their coordinates"):
+        formulate(far, [0])
+    # The same cells at the origin, or ten times larger there, are fine.
+    check_resolution(quad_topology(mesh.p * 3e-9, mesh.t))
+    check_resolution(quad_topology(mesh.p * 3e-5 + 1e6, mesh.t))
