@@ -923,7 +923,6 @@ RUN_DEFAULTS = {"theta": 0.5, "marking": "doerfler", "ratio": 2.0, "c": 1.0, "y_
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .adapt import adapt, convergence_rate, plot_convergence
 
     if args.uniform and args.refine:
         raise _UsageError(
@@ -965,10 +964,38 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise _UsageError("--out needs a directory name, got an empty one")
     case = load_case(args.case, args.element)
     out = Path(args.out)
+    # The outermost directory this run creates (out, or a missing parent of it).
+    created = None if out.exists() else out
+    while created is not None and not created.parent.exists():
+        created = created.parent
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InvalidProblemError(f"--out {out}: cannot create the directory: {e}") from None
+    try:
+        return _run_case(args, case, out)
+    except BaseException:
+        if created is not None:
+            _remove_if_empty(created)  # a run refused before its first round leaves nothing
+        raise
+
+
+def _remove_if_empty(directory: Path) -> None:
+    """Remove ``directory`` if it holds no file (empty subdirectories only)."""
+    try:
+        entries = sorted(directory.rglob("*"), key=lambda q: len(q.parts), reverse=True)
+        if any(not q.is_dir() for q in entries):
+            return
+        for q in entries:
+            q.rmdir()
+        directory.rmdir()
+    except OSError:  # pragma: no cover - best effort, the error being raised matters more
+        pass
+
+
+def _run_case(args: argparse.Namespace, case, out: Path) -> int:
+    from .adapt import adapt, convergence_rate, plot_convergence
+
     max_dofs = args.max_dofs
     if max_dofs is None and args.max_elements is None and args.tol is None:
         # The mesh grows 1.5 to 3 times a round: 20 rounds unbounded outgrow any memory.

@@ -346,8 +346,17 @@ def _planar_points(path: Path, points: np.ndarray) -> np.ndarray:
         if np.ptp(z) > 1e-12 * scale:
             i = int(np.argmax(np.abs(z - z[0])))
             raise MeshReadError(
-                f"{path}: the mesh is not planar: z ranges over [{z.min():.6g}, {z.max():.6g}] "
-                f"(point {i} has z = {z[i]:.6g}); fem-adapt refines 2D meshes"
+                f"{path}: the mesh does not lie in a plane z = constant: z ranges over "
+                f"[{z.min():.6g}, {z.max():.6g}] (point {i} has z = {z[i]:.6g}); fem-adapt "
+                "refines 2D meshes in (x, y)"
+            )
+        if z[0] != 0:
+            # The mesh is read as 2D: whatever is written from it lies at z = 0.
+            logger.warning(
+                "%s lies in the plane z = %.6g: fem-adapt works in (x, y), and the meshes "
+                "it writes from it lie at z = 0",
+                path,
+                z[0],
             )
     return np.ascontiguousarray(pts[:, :2].T)
 

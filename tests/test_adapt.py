@@ -676,6 +676,25 @@ def test_adapt_refuses_a_first_mesh_over_the_budget(case, tmp_path):
     assert len(adapt(case.problem, case.mesh, rounds=3, max_elements=n_cells).rows) == 1
 
 
+def test_cli_run_refused_before_its_first_round_leaves_no_directory(tmp_path, capsys):
+    """The API left nothing; the CLI had created --out before adapt refused the budget."""
+    out = tmp_path / "new" / "run"
+    for budget in (["--max-dofs", "1"], ["--max-elements", "1"]):
+        assert main(["run", "lshape", "--out", str(out), *budget]) == 2
+        assert "nothing can be solved within the budget" in capsys.readouterr().err
+        assert not (tmp_path / "new").exists()
+    # A directory that was there before stays, with what it holds.
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "notes.txt").write_text("mine")
+    assert main(["run", "lshape", "--out", str(kept), "--max-dofs", "1"]) == 2
+    assert (kept / "notes.txt").read_text() == "mine"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["run", "lshape", "--out", str(empty), "--max-dofs", "1"]) == 2
+    assert empty.is_dir()
+
+
 def test_resume_with_nothing_saved_says_so(case, tmp_path, caplog):
     with caplog.at_level("WARNING", logger="fem_adapt.adapt"):
         result = adapt(case.problem, case.mesh, rounds=2, out=tmp_path / "new", resume=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
 
@@ -139,17 +140,25 @@ def test_read_gmsh_physical_names(tmp_path):
     assert len(m.boundaries["inlet"]) == 2
 
 
-def test_constant_z_is_dropped(tmp_path):
+def test_constant_z_is_dropped_with_a_warning_unless_it_is_zero(tmp_path, caplog):
     p, q = ccw_grid(2, 2)
-    m = read_mesh(write(tmp_path / "z.vtu", pad3(p, 5.0), [("quad", q)]))
+    with caplog.at_level(logging.WARNING, logger="fem_adapt"):
+        m = read_mesh(write(tmp_path / "z.vtu", pad3(p, 5.0), [("quad", q)]))
     assert m.p.shape == (2, 9)
+    # Whatever is written from it lies at z = 0: the user is told.
+    assert any("lies in the plane z = 5" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="fem_adapt"):
+        read_mesh(write(tmp_path / "z0.vtu", pad3(p, 0.0), [("quad", q)]))
+    assert not caplog.records
 
 
 def test_non_planar_mesh_is_rejected(tmp_path):
     p, q = ccw_grid(2, 2)
     z = np.zeros(len(p))
     z[4] = 0.1
-    with pytest.raises(MeshReadError, match=r"z\.vtu: the mesh is not planar.*point 4"):
+    planar = r"z\.vtu: the mesh does not lie in a plane z = constant.*point 4"
+    with pytest.raises(MeshReadError, match=planar):
         read_mesh(write(tmp_path / "z.vtu", pad3(p, z), [("quad", q)]))
 
 
