@@ -689,8 +689,15 @@ def _exact_error(problem, solution, exact_norm, k: int, row: dict) -> None:
 def _estimate(estimate_fn, solution, k: int, row: dict) -> Indicators:
     indicators = _timed(row, "t_estimate", k, "estimate", estimate_fn, solution)
     m = solution.basis.mesh.t.shape[1]
-    eta = np.asarray(getattr(indicators, "eta", None))
-    directional = np.asarray(getattr(indicators, "directional", None))
+    if not (hasattr(indicators, "eta") and hasattr(indicators, "directional")):
+        raise AdaptError(
+            f"the estimator returned {type(indicators).__name__}, expected Indicators "
+            f"(eta of shape ({m},) and directional of shape (2, {m}))",
+            round=k,
+            stage="estimate",
+        )
+    eta = np.asarray(indicators.eta)
+    directional = np.asarray(indicators.directional)
     if eta.shape != (m,):
         raise AdaptError(
             f"the estimator returned {eta.shape} indicators for {m} elements, expected ({m},)",
@@ -1351,7 +1358,11 @@ def _initial_state(mesh, outdir, resume: bool, options: AdaptOptions, problem) -
         except Exception as e:  # noqa: BLE001 - any damage: the round before may do
             # Rounds are written atomically, so only outside damage gets here; the
             # round before is as good a start (this one is computed again).
-            reason = "it holds Python objects" if "allow_pickle" in str(e) else str(e)
+            reason = str(e)
+            if "allow_pickle" in reason:  # np.load took it for a pickle: no npz archive
+                with open(path, "rb") as f:
+                    is_zip = f.read(4) == b"PK\x03\x04"
+                reason = "it holds Python objects" if is_zip else "it is no npz archive"
             log.warning("resume: cannot read %s (%s): trying the round before", path, reason)
             unreadable.append(path)
     if unreadable and len(unreadable) == len(files):

@@ -57,6 +57,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import re
 import signal
 import sys
@@ -151,16 +152,30 @@ def build_parser() -> argparse.ArgumentParser:
         description="Optimal conforming anisotropic refinement of all-quad meshes.",
     )
     parser.add_argument("--version", action="version", version=f"{PROG} {_version()}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
+    def noise_options(target: argparse.ArgumentParser) -> None:
+        # Before or after the command (fem-adapt -v refine ..., fem-adapt refine -v ...).
+        # No defaults here: a subparser's default would overwrite what was given
+        # before the command; main() fills them in.
+        noise = target.add_mutually_exclusive_group()
+        noise.add_argument(
+            "-v",
+            "--verbose",
+            action="count",
+            default=argparse.SUPPRESS,
+            help="log progress (-vv: debug)",
+        )
+        noise.add_argument(
+            "--quiet",
+            action="store_true",
+            default=argparse.SUPPRESS,
+            help="print nothing but errors (no statistics)",
+        )
+
+    noise_options(parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     common = _Parser(add_help=False)
-    noise = common.add_mutually_exclusive_group()
-    noise.add_argument(
-        "-v", "--verbose", action="count", default=0, help="log progress (-vv: debug)"
-    )
-    noise.add_argument(
-        "--quiet", action="store_true", help="print nothing but errors (no statistics)"
-    )
+    noise_options(common)
 
     refine = sub.add_parser(
         "refine",
@@ -518,8 +533,12 @@ def _edges_from_expression(expr: str, topo: QuadTopology) -> np.ndarray:
         with np.errstate(all="ignore"):
             value = eval(code, {"__builtins__": {}, "np": np}, {"x": mid[0], "y": mid[1]})
     except Exception as e:
+        hint = ""
+        if isinstance(e, NameError):
+            # No builtins: int, abs, len... are not there, numpy's are.
+            hint = " (the expression sees x, y and np only, no Python builtins: np.abs, np.int64)"
         raise InvalidProblemError(
-            f"--split-where {expr!r} failed: {type(e).__name__}: {' '.join(str(e).split())}"
+            f"--split-where {expr!r} failed: {type(e).__name__}: {' '.join(str(e).split())}" + hint
         ) from None
     try:
         mask = np.broadcast_to(np.asarray(value), (topo.n_edges,))
@@ -689,6 +708,12 @@ def _cmd_refine(args: argparse.Namespace) -> int:
             "--split-edges names vertices of the input mesh, so it cannot be re-evaluated "
             "each round: with --rounds use --split-boundary or --split-where"
         )
+    for flag, name in (("-o", args.output), ("--stats-json", args.stats_json), ("--png", args.png)):
+        # Path() drops a trailing separator: "out.vtu/" would become a file out.vtu.
+        if name and name.endswith(("/", os.sep)):
+            raise _UsageError(
+                f"{flag} {name}: ends with a path separator (a directory), expected a file name"
+            )
     out_path = Path(args.output)
     outputs = _check_distinct_paths(args.input, out_path, args.rounds, args.stats_json, args.png)
     if args.png_window and not args.png:
@@ -1126,6 +1151,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             args = parser.parse_args(argv)
         except SystemExit as e:  # --help, --version
             return int(e.code or 0) if not isinstance(e.code, str) else EXIT_USAGE
+        args.verbose = getattr(args, "verbose", 0)
+        args.quiet = getattr(args, "quiet", False)
+        if args.verbose and args.quiet:  # one before the command, one after it
+            raise _UsageError("-v/--verbose and --quiet exclude each other")
         if args.quiet:
             level = logging.ERROR
         else:

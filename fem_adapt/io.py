@@ -164,7 +164,12 @@ def _meshio_reason(error: BaseException, buf: _stdio.StringIO) -> str:
         return _one_line(" ".join(lines)) or "not a valid file of this format"
     if isinstance(error, ValueError) and "need at least one array to concatenate" in str(error):
         return "it holds no cells"  # meshio's VTU reader concatenates the (empty) cell blocks
-    return _one_line(error) or type(error).__name__
+    reason = _one_line(error) or type(error).__name__
+    if isinstance(error, (ValueError, IndexError)) and not isinstance(error, meshio.ReadError):
+        # numpy's words from inside the reader (a reshape, an index): the counts the
+        # file declares do not match the data it holds.
+        return f"the file is malformed or truncated (its counts and data disagree: {reason})"
+    return reason
 
 
 def _format_of(path: Path, file_format: str | None, *, writing: bool) -> str:

@@ -339,6 +339,13 @@ def test_estimator_of_the_wrong_length(case):
         adapt(case.problem, case.mesh, rounds=3, estimator=short)
 
 
+def test_estimator_returning_no_indicators_says_what_it_returned(case):
+    # It had said "the estimator returned () indicators for 12 elements".
+    for wrong, name in ((lambda solution: None, "NoneType"), (lambda solution: [1.0], "list")):
+        with pytest.raises(AdaptError, match=rf"stage estimate: .*returned {name}, expected "):
+            adapt(case.problem, case.mesh, rounds=2, estimator=wrong)
+
+
 @pytest.mark.parametrize("what", ["eta", "directional"])
 def test_estimator_with_nan_or_negative_values_names_the_elements(case, what):
     def broken(solution):
@@ -876,9 +883,15 @@ def test_resume_steps_back_over_a_damaged_last_round(case, tmp_path, caplog, dam
     # Every saved round damaged: one error naming the files, at the last round.
     for path in (tmp_path / "state").glob("round_*.npz"):
         path.write_bytes(b"junk")
-    with pytest.raises(AdaptError, match="cannot read any saved round") as info:
+    caplog.clear()
+    with (
+        caplog.at_level("WARNING", logger="fem_adapt"),
+        pytest.raises(AdaptError, match="cannot read any saved round") as info,
+    ):
         adapt(case.problem, case.mesh, rounds=7, out=tmp_path, resume=True)
     assert info.value.stage == "resume" and info.value.round > 0
+    # Junk is no npz archive (numpy's own words had said it holds Python objects).
+    assert "(it is no npz archive)" in caplog.text and "Python objects" not in caplog.text
 
 
 def test_the_loop_takes_the_stable_steps_gap(case, tmp_path):

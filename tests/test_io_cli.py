@@ -1103,3 +1103,59 @@ def test_cli_rounds_stop_clearly_where_cells_get_too_thin_for_their_coordinates(
     assert not out.exists() and sorted(tmp_path.iterdir()) == [src, tmp_path / "thin.vtu"]
     code, _, err = run(capsys, "refine", src, "--split-where", where, "-o", out)
     assert code == 0 and out.exists()
+
+
+def test_cli_noise_options_before_or_after_the_command(tmp_path, capsys):
+    src = tagged_grid(tmp_path / "in.vtu")
+    out = tmp_path / "out.vtu"
+    args = [src, "--split-boundary", "1", "-o", out]
+    # -v before the command had been refused ("unrecognized arguments").
+    code, _, err = run(capsys, "-v", "refine", *args)
+    assert code == 0 and "INFO: read" in err
+    out.unlink()
+    code, _, err = run(capsys, "refine", *args, "-v")
+    assert code == 0 and "INFO: read" in err
+    out.unlink()
+    code, stdout, err = run(capsys, "--quiet", "refine", *args)
+    assert code == 0 and stdout == "" and "INFO" not in err
+    out.unlink()
+    code, _, err = run(capsys, "-v", "refine", *args, "--quiet")
+    assert code == 2 and "-v/--verbose and --quiet exclude each other" in err
+    assert not out.exists()
+
+
+def test_cli_output_names_ending_in_a_separator_are_refused(tmp_path, capsys):
+    src = tagged_grid(tmp_path / "in.vtu")
+    for flag, name in (("-o", "out.vtu/"), ("--stats-json", "s.json/"), ("--png", "p.png/")):
+        given = f"{tmp_path}/{name}"  # (tmp_path / name would drop the separator)
+        args = ["refine", src, "--split-boundary", "1", "-o", tmp_path / "out.vtu"]
+        if flag == "-o":
+            args[-1] = given
+        else:
+            args += [flag, given]
+        code, _, err = run(capsys, *args)
+        # Path() drops the separator: "out.vtu/" had silently become the file out.vtu.
+        assert code == 2 and f"{flag} {given}" in err and "path separator" in err
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["in.vtu"]
+
+
+def test_cli_split_where_without_builtins_says_which_names_there_are(tmp_path, capsys):
+    src = tagged_grid(tmp_path / "in.vtu")
+    out = tmp_path / "out.vtu"
+    code, _, err = run(capsys, "refine", src, "--split-where", "abs(x) < 0.5", "-o", out)
+    assert code == 2 and "NameError" in err and "x, y and np only" in err and "np.abs" in err
+    code, _, _ = run(capsys, "refine", src, "--split-where", "np.abs(x) < 0.5", "-o", out)
+    assert code == 0
+
+
+def test_a_truncated_file_is_called_malformed_not_left_to_numpy(tmp_path):
+    p, q = ccw_grid(3, 3)
+    good = tmp_path / "good.vtk"
+    meshio.write(good, meshio.Mesh(pad3(p), [("quad", q)]), binary=False)
+    lines = good.read_text().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("POINTS"))
+    # Drop one line of coordinates: the POINTS count no longer matches the data.
+    (tmp_path / "cut.vtk").write_text("\n".join(lines[: at + 1] + lines[at + 2 :]) + "\n")
+    with pytest.raises(MeshReadError, match=r"cut\.vtk: .*malformed or truncated \(its counts"):
+        read_mesh(tmp_path / "cut.vtk")
+    assert read_mesh(good).t.shape == (4, 9)
