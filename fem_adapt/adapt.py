@@ -157,6 +157,32 @@ class AdaptOptions:
     """Everything besides the problem and the stopping rules that fixes the results.
 
     A resumed run must use the same options; they are stored with the state.
+    The fields are :func:`adapt`'s parameters of the same names.
+
+    Attributes
+    ----------
+    estimator : str
+        ``"residual"``, ``"kelly"``, ``"zz"`` or the name of a callable.
+    marking : str
+        ``"doerfler"``, ``"maximum"`` or ``"all"``.
+    theta : float
+        Doerfler's bulk fraction, or the fraction of the largest indicator.
+    anisotropic : bool
+        Split only across the direction that needs it (:func:`~fem_adapt.mark.element_edges`).
+    ratio : float
+        The anisotropy threshold.
+    uniform : bool
+        Split every edge every round (the uniform reference).
+    c : float
+        Penalty per y-configuration.
+    y_faces : str
+        Where the simple refinement may put a y: ``"square"`` or ``"all"``.
+    refine : str
+        ``"stable"`` (Problem 13), ``"simple"`` (Problem 6) or a callable's name.
+    validate : bool
+        Check every refined mesh.
+    gap : float
+        The stable search's relative optimality tolerance (0: exact).
     """
 
     estimator: str = "residual"
@@ -302,6 +328,17 @@ def simple_refiner(
         degrees, the estimator's efficiency creeping from 2.7 to 3.7, and a Q1
         rate of 0.46 over the later rounds). The stable formulation is meant to
         replace this rule.
+
+    Returns
+    -------
+    Refiner
+        ``refine(mesh, split, history, round, previous=None) -> RefinedMesh``,
+        for :func:`adapt`'s ``refine``.
+
+    Raises
+    ------
+    InvalidProblemError
+        An unknown ``y_faces``.
     """
     if y_faces not in ("square", "all"):
         raise InvalidProblemError(f"y_faces must be 'square' or 'all', got {y_faces!r}")
@@ -334,6 +371,28 @@ def stable_refiner(
     trusts the history it is given (the loop's own: the previous round's
     templates made it, or a resume checked it) and skips its geometry check;
     outside the loop, call :func:`~fem_adapt.stable.refine_stable`.
+
+    Parameters
+    ----------
+    c : float
+        Penalty of one y-configuration relative to one split.
+    method : {"auto", "tjoin", "milp"}
+        The stable solver.
+    time_limit : float
+        Seconds per round's solve.
+    gap : float
+        Relative optimality tolerance in [0, 1) (0: the optimum).
+
+    Returns
+    -------
+    Refiner
+        ``refine(mesh, split, history, round, previous=None) ->
+        StableRefinedMesh``, for :func:`adapt`'s ``refine``.
+
+    Raises
+    ------
+    InvalidProblemError
+        A ``time_limit`` or ``gap`` out of range.
     """
     from .stable import refine_stable, warm_worker_for
 

@@ -320,6 +320,12 @@ def indicators(topo: QuadTopology, split: np.ndarray) -> np.ndarray:
 def evaluate(problem: RefinementProblem, split: np.ndarray) -> tuple[float, np.ndarray]:
     """Objective and y-configurations of a split mask, checking feasibility.
 
+    Parameters
+    ----------
+    problem : RefinementProblem
+    split : (E,) bool array
+        The edges split (S among them).
+
     Returns
     -------
     objective : float

@@ -41,6 +41,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import meshio
 import numpy as np
@@ -59,6 +60,10 @@ __all__ = [
     "stage_text",
     "write_mesh",
 ]
+
+
+if TYPE_CHECKING:
+    from .templates import RefinedMesh
 
 logger = logging.getLogger(__name__)
 
@@ -885,17 +890,30 @@ def _state_hint(data: Mapping[str, np.ndarray]) -> str:
 
 def stage_mesh(
     path: str | os.PathLike,
-    mesh,
+    mesh: MeshQuad1 | RefinedMesh,
     *,
     cell_data: Mapping[str, np.ndarray] | None = None,
     file_format: str | None = None,
 ) -> StagedWrite:
     """Write ``mesh`` to a staging directory next to ``path``; see :func:`write_mesh`.
 
+    For writes that must land together (a mesh, its statistics and its
+    picture): stage each, then commit them all, or discard them all.
+
+    Parameters
+    ----------
+    path, mesh, cell_data, file_format
+        As for :func:`write_mesh`.
+
     Returns
     -------
     StagedWrite
         Call :meth:`StagedWrite.commit` to move the file(s) into place.
+
+    Raises
+    ------
+    MeshWriteError
+        As :func:`write_mesh` (nothing is left behind).
     """
     path = Path(path)
     skmesh, data = _split_input(mesh)
@@ -943,7 +961,7 @@ def stage_mesh(
 
 def write_mesh(
     path: str | os.PathLike,
-    mesh,
+    mesh: MeshQuad1 | RefinedMesh,
     *,
     cell_data: Mapping[str, np.ndarray] | None = None,
     file_format: str | None = None,

@@ -12,6 +12,18 @@ def grid(nx: int, ny: int, *, size: tuple[float, float] = (1.0, 1.0)) -> MeshQua
     """Structured ``nx`` x ``ny`` grid of the rectangle ``[0, size[0]] x [0, size[1]]``.
 
     Cells are clockwise, as scikit-fem's ``init_tensor`` makes them.
+
+    Parameters
+    ----------
+    nx, ny : int
+        Cells along x and y.
+    size : (float, float)
+        The rectangle's width and height.
+
+    Returns
+    -------
+    skfem.MeshQuad1
+        ``nx * ny`` quads.
     """
     return MeshQuad1.init_tensor(np.linspace(0, size[0], nx + 1), np.linspace(0, size[1], ny + 1))
 
@@ -24,6 +36,20 @@ def jittered_grid(nx: int, ny: int, *, amount: float = 0.25, seed: int = 0) -> M
     ``2 amount`` cell widths per coordinate (at 0.25, the default, with
     probability one). Larger amounts may fold cells (at 0.4, about every other
     8 x 8 grid has a non-convex cell).
+
+    Parameters
+    ----------
+    nx, ny : int
+        Cells along x and y.
+    amount : float
+        Largest move of a vertex, per coordinate, in cell widths.
+    seed : int
+        Of the random moves (the same seed gives the same mesh).
+
+    Returns
+    -------
+    skfem.MeshQuad1
+        ``nx * ny`` quads, the boundary vertices in place.
     """
     m = grid(nx, ny)
     rng = np.random.default_rng(seed)
@@ -34,8 +60,19 @@ def jittered_grid(nx: int, ny: int, *, amount: float = 0.25, seed: int = 0) -> M
     return MeshQuad1(p, m.t)
 
 
-def annulus(n_around: int, n_along: int, *, r_inner: float = 1.0, r_outer: float = 2.0):
+def annulus(
+    n_around: int, n_along: int, *, r_inner: float = 1.0, r_outer: float = 2.0
+) -> tuple[MeshQuad1, np.ndarray]:
     """The paper's "cylinder" as a planar annulus, clockwise cells.
+
+    Parameters
+    ----------
+    n_around : int
+        Cells around the annulus (the inner loop's edges).
+    n_along : int
+        Cells from the inner to the outer circle.
+    r_inner, r_outer : float
+        The radii.
 
     Returns
     -------

@@ -16,6 +16,19 @@ __all__ = ["naive_solution"]
 def naive_solution(problem: RefinementProblem) -> RefinementSolution:
     """Split whole strips: conforming without any y-configuration.
 
+    The baseline the optimal refinement is measured against: every strip
+    (chord) that holds an edge of S is split along its whole length.
+
+    Parameters
+    ----------
+    problem : RefinementProblem
+        From :func:`~fem_adapt.formulation.formulate`.
+
+    Returns
+    -------
+    RefinementSolution
+        With ``solver="naive"`` and no y-configuration.
+
     Raises
     ------
     InfeasibleRefinementError

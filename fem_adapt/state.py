@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import meshio
 import numpy as np
@@ -17,6 +18,9 @@ from .errors import InvalidProblemError, MeshReadError, _preview
 from .stable import HISTORY_RTOL, YRegions, regions_from_labels
 from .stable.formulation import _history_mismatch
 from .templates import MeshHistory
+
+if TYPE_CHECKING:
+    from skfem import MeshQuad1
 
 __all__ = ["state_cell_data", "save_state", "load_state", "saved_state"]
 
@@ -43,8 +47,35 @@ def state_cell_data(history: MeshHistory, regions: YRegions | None) -> dict[str,
     }
 
 
-def save_state(path: str | os.PathLike, mesh, history: MeshHistory, regions: YRegions | None):
-    """Write ``mesh`` with its refinement state (atomic, see :func:`fem_adapt.io.write_mesh`)."""
+def save_state(
+    path: str | os.PathLike, mesh: MeshQuad1, history: MeshHistory, regions: YRegions | None
+) -> None:
+    """Write ``mesh`` with its refinement state, so that a study can stop and go on.
+
+    The history (each face's origin quad and parametric corners) and the
+    y-regions go into the file as cell data; :func:`load_state` reads them back,
+    and refining the loaded mesh gives what refining the saved one would.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A format with named cell data (``.vtu``, ``.xdmf``, ``.vtk``); written
+        atomically (see :func:`fem_adapt.io.write_mesh`).
+    mesh : skfem.MeshQuad1
+        The refined mesh itself (``out.mesh`` of a refinement).
+    history : MeshHistory
+        Its history (``out.history``).
+    regions : YRegions or None
+        Its y-regions (``out.regions`` of a stable refinement).
+
+    Raises
+    ------
+    InvalidProblemError
+        ``mesh`` not a mesh (a refinement result passed whole), a history or
+        regions of the wrong type, or a history of another mesh (face counts).
+    MeshWriteError
+        The file cannot be written (nothing is left behind).
+    """
     from .io import write_mesh
 
     if not hasattr(mesh, "t") or not hasattr(mesh, "p"):
@@ -68,8 +99,12 @@ def save_state(path: str | os.PathLike, mesh, history: MeshHistory, regions: YRe
     write_mesh(path, mesh, cell_data=state_cell_data(history, regions))
 
 
-def load_state(path: str | os.PathLike):
+def load_state(path: str | os.PathLike) -> tuple[MeshQuad1, MeshHistory, YRegions]:
     """Read a mesh written by :func:`save_state`.
+
+    Parameters
+    ----------
+    path : str or path-like
 
     Returns
     -------
@@ -80,7 +115,8 @@ def load_state(path: str | os.PathLike):
     Raises
     ------
     MeshReadError
-        If the file lacks the state arrays.
+        If the file lacks the state arrays, or they are damaged (naming the
+        array and the cells).
     """
     from .io import read_mesh
 

@@ -244,14 +244,17 @@ class QuadTopology:
 
     @property
     def n_faces(self) -> int:
+        """M, the number of cells."""
         return self.t.shape[1]
 
     @property
     def n_edges(self) -> int:
+        """E, the number of edges."""
         return self.edges.shape[1]
 
     @property
     def n_vertices(self) -> int:
+        """N, the number of vertices."""
         return self.p.shape[1]
 
     def neighbour(self, local: int | np.ndarray | None = None) -> np.ndarray:

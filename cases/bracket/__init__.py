@@ -50,7 +50,21 @@ def bracket_mesh(n: int = 2) -> MeshQuad1:
 
 
 def make_case(element: str = "Q1", *, n: int = 2, linear_solver: str = "direct") -> Case:
-    """The bracket with Q1 or Q2 vector elements on :func:`bracket_mesh` ``(n)``."""
+    """The bracket with Q1 or Q2 vector elements on :func:`bracket_mesh` ``(n)``.
+
+    Parameters
+    ----------
+    element : {"Q1", "Q2"}
+    n : int
+        The initial mesh's refinement level (:func:`bracket_mesh`).
+    linear_solver : {"direct", "cg"}
+
+    Returns
+    -------
+    fem_adapt.adapt.Case
+        The problem and its initial mesh (no exact solution is known), for
+        :func:`fem_adapt.adapt.adapt`.
+    """
     problem = Elasticity(
         element=element,
         E=1.0,

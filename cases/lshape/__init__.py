@@ -91,7 +91,21 @@ def lshape_mesh(n: int = 2) -> MeshQuad1:
 
 
 def make_case(element: str = "Q1", *, n: int = 2, linear_solver: str = "direct") -> Case:
-    """The L-shape case with Q1 or Q2 elements on :func:`lshape_mesh` ``(n)``."""
+    """The L-shape case with Q1 or Q2 elements on :func:`lshape_mesh` ``(n)``.
+
+    Parameters
+    ----------
+    element : {"Q1", "Q2"}
+    n : int
+        The initial mesh's refinement level (:func:`lshape_mesh`).
+    linear_solver : {"direct", "cg"}
+
+    Returns
+    -------
+    fem_adapt.adapt.Case
+        The problem, its initial mesh and the exact solution's energy norm
+        (for relative errors), for :func:`fem_adapt.adapt.adapt`.
+    """
     problem = Poisson(
         element=element,
         kappa=1.0,
