@@ -656,9 +656,7 @@ def kelly_estimator(solution: FESolution) -> Indicators:
     Parameters
     ----------
     solution : solvers.base.FESolution
-        A discrete solution: ``problem``, ``basis`` (a scikit-fem ``CellBasis``
-        of ``ElementQuad1``, ``ElementQuad2`` or a vector of them, on a
-        ``MeshQuad1``) and ``u`` (one value per DOF).
+        As for :func:`residual_estimator`.
 
     Returns
     -------
@@ -668,8 +666,7 @@ def kelly_estimator(solution: FESolution) -> Indicators:
     Raises
     ------
     InvalidProblemError
-        ``u`` of the wrong length or not finite, an element the estimators do
-        not support, or one other than the problem's (:func:`_check_solution`).
+        As :func:`residual_estimator`.
     """
     _check_solution(solution)
     return _indicators(_jump_terms(solution, _degree(solution.basis)), "kelly")
@@ -715,9 +712,7 @@ def zz_estimator(solution: FESolution) -> Indicators:
     Parameters
     ----------
     solution : solvers.base.FESolution
-        A discrete solution: ``problem``, ``basis`` (a scikit-fem ``CellBasis``
-        of ``ElementQuad1``, ``ElementQuad2`` or a vector of them, on a
-        ``MeshQuad1``) and ``u`` (one value per DOF).
+        As for :func:`residual_estimator`.
         ``solution.problem`` provides ``flux``.
 
     Returns
@@ -728,8 +723,7 @@ def zz_estimator(solution: FESolution) -> Indicators:
     Raises
     ------
     InvalidProblemError
-        ``u`` of the wrong length or not finite, an element the estimators do
-        not support, or one other than the problem's (:func:`_check_solution`).
+        As :func:`residual_estimator`.
     """
     _check_solution(solution)
     problem = _problem(solution)
@@ -765,9 +759,7 @@ def estimate(solution: FESolution, method: str = "residual") -> Indicators:
     Parameters
     ----------
     solution : solvers.base.FESolution
-        A discrete solution: ``problem``, ``basis`` (a scikit-fem ``CellBasis``
-        of ``ElementQuad1``, ``ElementQuad2`` or a vector of them, on a
-        ``MeshQuad1``) and ``u`` (one value per DOF).
+        As for :func:`residual_estimator`.
     method : {"residual", "kelly", "zz"}
         The estimator (module docstring).
 
@@ -802,9 +794,7 @@ def edge_flux(solution: FESolution) -> np.ndarray:
     Parameters
     ----------
     solution : solvers.base.FESolution
-        A discrete solution: ``problem``, ``basis`` (a scikit-fem ``CellBasis``
-        of ``ElementQuad1``, ``ElementQuad2`` or a vector of them, on a
-        ``MeshQuad1``) and ``u`` (one value per DOF).
+        As for :func:`residual_estimator`.
         ``solution.problem`` provides ``flux``.
 
     Returns
@@ -816,8 +806,7 @@ def edge_flux(solution: FESolution) -> np.ndarray:
     Raises
     ------
     InvalidProblemError
-        ``u`` of the wrong length or not finite, an element the estimators do
-        not support, or one other than the problem's (:func:`_check_solution`).
+        As :func:`residual_estimator`.
     """
     _check_solution(solution)
     problem = _problem(solution)
