@@ -533,8 +533,9 @@ def compensation_costs() -> list[tuple[int, int]]:
 
     For each conforming split of a y-region's faces with both long edges split,
     d = (4 splits of the parent + the 2 x 2 grid's cost) - (2 splits + c for the
-    y + the cost Problem 6 charges the y-faces). Derived from the rules of this
-    module, not copied: tests compare it with the paper's table.
+    y + the cost Problem 6 charges the y-faces). Derived from the stable rules
+    (the region's slots and grid, :mod:`fem_adapt.stable.regions`), not copied:
+    tests compare it with the paper's table.
     """
     out = []
     free = [S_V0M0, S_M0V1, S_V1M1, S_M1V2, I_CM0, I_CM1, DIAG]

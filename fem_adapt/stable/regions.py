@@ -60,7 +60,7 @@ class YRegions:
     faces : (R, 3) int array
         Faces A (corner square), B, C of each region.
     vertices : (R, 7) int array
-        Vertices v0, v1, v2, v3, m0, m1, c (see the module docstring).
+        Vertices v0, v1, v2, v3, m0, m1, c (see the diagram of :mod:`fem_adapt.stable`).
     """
 
     faces: np.ndarray
