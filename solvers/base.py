@@ -289,6 +289,25 @@ def linear_solve(
     refinement appends new vertices at the end: on adapted meshes that numbering
     made the factorization 5x (at 1.7e5 DOFs) to 100x (at 5e5) slower and denser
     than on the same mesh renumbered in space.
+
+    Parameters
+    ----------
+    a : (n, n) sparse matrix
+    b : (n,) float array
+    method : {"direct", "cg"}
+    points : (2, n) float array, optional
+        The unknowns' locations, for the renumbering (``direct`` only).
+
+    Returns
+    -------
+    (n,) float array
+
+    Raises
+    ------
+    SolveError
+        A singular factorization, cg without convergence, or non-finite values.
+    InvalidProblemError
+        An unknown ``method``.
     """
     perm = None
     if points is not None and method == "direct":
