@@ -244,6 +244,19 @@ def hessian(basis: CellBasis, u: np.ndarray, x: np.ndarray | None = None) -> np.
         ``[..., i, j, m, k]``: ``d^2 u / dx_i dx_j`` on element ``m`` at point ``k``
         (the leading axis of a vector field is the component).
     """
+    return _derivatives(basis, u, x)[1]
+
+
+def _derivatives(
+    basis: CellBasis, u: np.ndarray, x: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Physical gradient and Hessian of ``u`` at reference points ``x`` (default
+    ``basis.X``): ``(2, M, q)`` and ``(2, 2, M, q)``, or ``(2, 2, M, q)`` and
+    ``(2, 2, 2, M, q)`` for a vector field (component first, as scikit-fem's
+    ``interpolate(u).grad``). :func:`hessian` computes the gradient on its way;
+    scikit-fem's ``interpolate`` would compute it again, after an ``np.unique``
+    of all element DOFs that a scalar basis does not need (0.56 s of a
+    4.8e5-quad estimate)."""
     x = basis.X if x is None else x
     name = _scalar_name(basis.elem)
     _, dphi, ddphi = reference_basis(name, x)
@@ -251,12 +264,13 @@ def hessian(basis: CellBasis, u: np.ndarray, x: np.ndarray | None = None) -> np.
     dofs = basis.element_dofs  # (n_local, M)
     vector = isinstance(basis.elem, ElementVector)
     comps = [u[dofs[c::2]] for c in range(2)] if vector else [u[dofs]]
-    out = []
+    grads, out = [], []
     for uc in comps:  # (n, M)
         d1 = _contract(uc[None], dphi)[0]  # (2, M, q): d u / d xi_a
         d2 = _contract(uc[None], ddphi.reshape(4, *ddphi.shape[2:]))[0]
         d2 = d2.reshape(2, 2, *d2.shape[1:])  # (2, 2, M, q): a view of its own product
         g = inv[0] * d1[0][None] + inv[1] * d1[1][None]  # g_i = sum_a inv[a, i] d1[a]
+        grads.append(g)
         corr = g[0] * mixed[0][:, None] + g[1] * mixed[1][:, None]
         d2[0, 1] -= corr
         d2[1, 0] -= corr
@@ -268,7 +282,9 @@ def hessian(basis: CellBasis, u: np.ndarray, x: np.ndarray | None = None) -> np.
             for j in range(2):
                 h[i, j] = inv[0, i] * right[0][j] + inv[1, i] * right[1][j]
         out.append(h)
-    return np.stack(out) if vector else out[0]
+    if vector:
+        return np.stack(grads), np.stack(out)
+    return grads[0], out[0]
 
 
 def _contract(a: np.ndarray, table: np.ndarray) -> np.ndarray:
@@ -552,9 +568,9 @@ def _residual_terms(solution, degree: int) -> np.ndarray:
     basis, u = solution.basis, solution.u
     mesh = basis.mesh
     tind = np.arange(mesh.t.shape[1])
-    field = basis.interpolate(u)
+    grad, hess = _derivatives(basis, u)
     x = np.asarray(basis.global_coordinates())
-    r = problem.residual(mesh, tind, x, field.grad, hessian(basis, u))
+    r = problem.residual(mesh, tind, x, grad, hess)
     r2 = np.sum(_sq(np.asarray(r)) * basis.dx, axis=1)
     _, area, widths = _cell_sizes(mesh)
     thickness = area / widths.max(axis=0)

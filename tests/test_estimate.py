@@ -99,6 +99,25 @@ def test_vector_hessian_components(y_mesh):
     np.testing.assert_allclose(h[1, 1, 1], 0.0, atol=1e-10)
 
 
+@pytest.mark.parametrize(
+    "elem",
+    [ElementQuad1(), ElementQuad2(), ElementVector(ElementQuad1()), ElementVector(ElementQuad2())],
+    ids=["Q1", "Q2", "vector Q1", "vector Q2"],
+)
+def test_the_residual_estimators_gradient_is_scikit_fems(y_mesh, elem):
+    # The residual estimator takes the gradient from the Hessian's own pass
+    # instead of scikit-fem's interpolate: the same values, in the same layout.
+    from fem_adapt.estimate import _derivatives
+
+    basis = CellBasis(y_mesh, elem)
+    u = np.random.default_rng(5).normal(size=basis.N)
+    grad, hess = _derivatives(basis, u)
+    theirs = np.asarray(basis.interpolate(u).grad)
+    assert grad.shape == theirs.shape
+    np.testing.assert_allclose(grad, theirs, rtol=0, atol=1e-12 * np.abs(theirs).max())
+    np.testing.assert_array_equal(hess, hessian(basis, u))
+
+
 def _poisson(element: str, exact, source=0.0, **kw) -> Poisson:
     return Poisson(element=element, dirichlet=exact, source=source, **kw)
 
