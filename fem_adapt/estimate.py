@@ -59,6 +59,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -345,9 +346,22 @@ class _EdgeTrace:
 
     grad: np.ndarray  # (2, n, q) or (2, 2, n, q)
     tind: np.ndarray  # (n,) cells
-    x: np.ndarray  # (2, n, q) physical points
     normal: np.ndarray  # (2, n) unit normal, outward of the side-0 cell
     dx: np.ndarray  # (n, q) length weights
+    start: np.ndarray  # (2, n) each edge's first point (the side-0 cell's vertex)
+    step: np.ndarray  # (2, n) from there to its last point
+    s: np.ndarray  # (q,) Gauss points in [0, 1]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """``(2, n, q)``: the shape of a vector per point."""
+        return (2, *self.dx.shape)
+
+    @cached_property
+    def x(self) -> np.ndarray:
+        """(2, n, q) physical points: only data on the boundary reads them, so
+        interior edges (most of them) never build this array."""
+        return self.start[:, :, None] + self.step[:, :, None] * self.s[None, None, :]
 
 
 def _gauss(order: int) -> tuple[np.ndarray, np.ndarray]:
@@ -436,8 +450,15 @@ def _edge_trace(basis, u: np.ndarray, facets: np.ndarray, side: int, order: int)
     # mesh is consistently oriented, so either side's Jacobian sign tells which.
     orient = np.sign(det[:, 0])
     normal = np.stack([d[1], -d[0]]) / length * orient
-    x = p[:, start][:, :, None] + d[:, :, None] * s[None, None, :]
-    return _EdgeTrace(grad=grad, tind=cells, x=x, normal=normal, dx=length[:, None] * w[None, :])
+    return _EdgeTrace(
+        grad=grad,
+        tind=cells,
+        normal=normal,
+        dx=length[:, None] * w[None, :],
+        start=p[:, start],
+        step=d,
+        s=s,
+    )
 
 
 def _edge_order(basis) -> int:
@@ -501,7 +522,7 @@ def _facet_integrals(solution) -> tuple[np.ndarray, np.ndarray]:
     if len(interior):
         sides = [_edge_trace(basis, u, interior, s, order) for s in (0, 1)]
         fluxes = [problem.flux(mesh, tr.tind, tr.grad) for tr in sides]
-        normal = np.broadcast_to(sides[0].normal[:, :, None], sides[0].x.shape)
+        normal = np.broadcast_to(sides[0].normal[:, :, None], sides[0].shape)
         jump = _normal_component(fluxes[0] - fluxes[1], normal)
         values[interior] = np.sum(_sq(jump) * sides[0].dx, axis=1)
     for facets, g, mask in _flux_boundary(problem, mesh):
@@ -510,7 +531,7 @@ def _facet_integrals(solution) -> tuple[np.ndarray, np.ndarray]:
             continue
         tr = _edge_trace(basis, u, facets, 0, order)
         flux = problem.flux(mesh, tr.tind, tr.grad)
-        normal = np.broadcast_to(tr.normal[:, :, None], tr.x.shape)
+        normal = np.broadcast_to(tr.normal[:, :, None], tr.shape)
         r = g(tr.x) - _normal_component(flux, normal)
         if mask is not None:  # only the prescribed components (a roller holds the other)
             r = r * np.asarray(mask, dtype=bool)[..., None]
@@ -838,7 +859,7 @@ def edge_flux(solution: FESolution) -> np.ndarray:
     for facets, side, factor in parts:
         tr = _edge_trace(basis, u, facets, side, order)
         flux = problem.flux(mesh, tr.tind, tr.grad)
-        normal = np.broadcast_to(tr.normal[:, :, None], tr.x.shape)
+        normal = np.broadcast_to(tr.normal[:, :, None], tr.shape)
         magnitude = np.sqrt(_sq(_normal_component(flux, normal)))
         out[facets] += factor * np.sum(magnitude * tr.dx, axis=1)
     return out
