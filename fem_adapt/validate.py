@@ -13,6 +13,7 @@ All checks are vectorised over cells, edges and boundary vertices.
 from __future__ import annotations
 
 import logging
+import weakref
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -170,14 +171,29 @@ def _histogram(values: np.ndarray) -> dict[int, int]:
     return {int(k): int(c) for k, c in zip(keys, counts, strict=True)}
 
 
+#: Area and boundary length per topology, kept while it lives: a refined mesh's
+#: are computed by its validation, and the next round's validation compares
+#: its own output with them (it had computed the reference's whole report).
+_MEASURES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _area_and_boundary(topo: QuadTopology) -> tuple[float, float]:
+    kept = _MEASURES.get(topo)
+    if kept is None:
+        p = topo.p
+        e = topo.edges[:, topo.boundary]
+        length = float(np.linalg.norm(p[:, e[1]] - p[:, e[0]], axis=0).sum())
+        kept = _MEASURES[topo] = (float(abs(_cell_areas(p, topo.t).sum())), length)
+    return kept
+
+
 def _report(topo: QuadTopology, y: int) -> MeshReport:
     p, t = topo.p, topo.t
     valence = np.bincount(topo.edges.ravel(), minlength=topo.n_vertices)
     on_boundary = np.zeros(topo.n_vertices, dtype=bool)
     on_boundary[topo.edges[:, topo.boundary].ravel()] = True
     angles = np.degrees(_corner_angles(p, t))
-    e = topo.edges[:, topo.boundary]
-    length = float(np.linalg.norm(p[:, e[1]] - p[:, e[0]], axis=0).sum())
+    area, length = _area_and_boundary(topo)
     return MeshReport(
         faces=topo.n_faces,
         vertices=topo.n_vertices,
@@ -187,7 +203,7 @@ def _report(topo: QuadTopology, y: int) -> MeshReport:
         y=int(y),
         min_angle_deg=float(angles.min()),
         max_angle_deg=float(angles.max()),
-        area=float(abs(_cell_areas(p, t).sum())),
+        area=area,
         boundary_length=length,
         orientation=topo.orientation,
     )
@@ -495,7 +511,7 @@ def validate_refinement(
     if reference is not None:
         ref_p, ref_t = _arrays(reference)
         ref_topo = quad_topology(ref_p, ref_t)
-        ref_report = _report(ref_topo, 0)
+        ref_area, ref_length = _area_and_boundary(ref_topo)
         # Far from the origin a new point's coordinates round to eps * |x|. Inner
         # points move no total area (both sides share them); a boundary point's
         # error moves it by the error times its boundary edges, and the boundary
@@ -504,7 +520,7 @@ def validate_refinement(
         _check_close(
             "area",
             report.area,
-            ref_report.area,
+            ref_area,
             rtol,
             "cells overlap, or part of the domain is not covered",
             atol=2.0 * rounding * report.boundary_length,
@@ -512,7 +528,7 @@ def validate_refinement(
         _check_close(
             "boundary length",
             report.boundary_length,
-            ref_report.boundary_length,
+            ref_length,
             rtol,
             "the refinement is not conforming (a hanging vertex or a gap between cells) "
             "or moved the boundary",
