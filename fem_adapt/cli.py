@@ -948,7 +948,6 @@ RUN_DEFAULTS = {"theta": 0.5, "marking": "doerfler", "ratio": 2.0, "c": 1.0, "y_
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-
     if args.uniform and args.refine:
         raise _UsageError(
             f"--uniform splits every edge every round: there is nothing for --{args.refine} "
