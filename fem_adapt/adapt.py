@@ -615,6 +615,10 @@ def adapt(
 
     solution = indicators = None
     stop = "rounds"
+    # The first mesh's facets from its topology (the input check keeps it), as each
+    # round's transfer does for the refined mesh: scikit-fem's own build of them
+    # for the first solve would cost 4 to 5 times as much.
+    share_facets(state.mesh)
     try:
         for k in range(state.round, rounds):
             row: dict[str, Any] = {"round": k}

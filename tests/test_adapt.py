@@ -920,3 +920,31 @@ def test_cli_run_gap(tmp_path, capsys):
     assert "--gap is the stable refinement's tolerance" in capsys.readouterr().err
     assert main(["run", "lshape", "--out", str(out), "--uniform", "--gap", "0.02"]) == 2
     assert "--gap would do nothing" in capsys.readouterr().err
+
+
+def test_the_first_mesh_gets_its_facets_from_its_topology_and_nothing_else_changes(monkeypatch):
+    from skfem import MeshQuad1
+
+    import fem_adapt.adapt as adapt_module
+
+    shared_ones = []
+    plain = adapt_module.share_facets
+
+    def spy(mesh, *args, **kwargs):
+        done = plain(mesh, *args, **kwargs)
+        if done:
+            shared_ones.append(mesh)
+        return done
+
+    monkeypatch.setattr(adapt_module, "share_facets", spy)
+    fresh = make_case("Q1")
+    shared = adapt(fresh.problem, fresh.mesh, rounds=3)
+    # The loop set them from the topology (scikit-fem had built its own, np.unique) ...
+    assert any(m is fresh.mesh for m in shared_ones)
+    own = MeshQuad1(fresh.mesh.p.copy(), fresh.mesh.t.copy())
+    for name in ("facets", "t2f", "f2t"):
+        np.testing.assert_array_equal(getattr(fresh.mesh, name), getattr(own, name))
+    # ... and a run on a mesh whose facets scikit-fem built itself is the same run.
+    built = make_case("Q1")
+    assert built.mesh.facets.shape[0] == 2  # scikit-fem builds them here
+    assert strip(adapt(built.problem, built.mesh, rounds=3).rows) == strip(shared.rows)
