@@ -400,3 +400,18 @@ def test_a_rollers_reaction_is_not_a_residual():
     s = problem.solve(mesh)
     for method in sorted(ESTIMATORS):
         assert estimate(s, method).estimate < 1e-10, method
+
+
+@pytest.mark.parametrize("kind", ["grid", "jittered", "refined"])
+def test_facet_locals_name_each_facets_local_edge_on_both_sides(kind, y_mesh):
+    from fem_adapt.estimate import _facet_locals
+
+    mesh = {"grid": grid(5, 3), "jittered": jittered_grid(6, 6, seed=4), "refined": y_mesh}[kind]
+    local = _facet_locals(mesh)
+    f2t, t2f = mesh.f2t, mesh.t2f
+    for side in (0, 1):
+        has = f2t[side] >= 0
+        cells, facets = f2t[side, has], np.flatnonzero(has)
+        # The definition: t2f[k, cell] == facet.
+        np.testing.assert_array_equal(t2f[local[side, has], cells], facets)
+    assert np.all(local[1, f2t[1] < 0] == -1) and np.all(local >= -1) and np.all(local < 4)
