@@ -402,7 +402,7 @@ def _edge_trace(
     facets: np.ndarray,
     side: int,
     order: int,
-    local: np.ndarray | None = None,
+    local: np.ndarray,
 ) -> _EdgeTrace:
     """Gradient of ``u`` on ``facets`` from cell ``f2t[side]`` (no inverse-map Newton).
 
@@ -410,12 +410,10 @@ def _edge_trace(
     of a physical edge point is known in closed form: the trace is exact however
     distorted the cells are (scikit-fem's facet bases invert the map by Newton,
     which fails on very flat cells). ``local``: :func:`_facet_locals` of the
-    mesh, for a caller that traces several facet sets.
+    mesh, computed once by a caller that traces several facet sets.
     """
     mesh = basis.mesh
     p, t = mesh.p, mesh.t
-    if local is None:
-        local = _facet_locals(mesh)
     f0 = mesh.f2t[0, facets]
     k0 = local[0, facets].astype(np.intp)
     start = t[k0, f0]  # orientation of every edge: from the side-0 cell's vertex k0

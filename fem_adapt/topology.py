@@ -39,9 +39,19 @@ def corner_cross_products(p: np.ndarray, t: np.ndarray) -> np.ndarray:
     and since the determinant is affine in each reference coordinate, all four
     positive means the map is orientation preserving on the whole cell.
     """
-    x, y = p[0][t], p[1][t]  # (4, M) each
-    ex, ey = x[[1, 2, 3, 0]] - x, y[[1, 2, 3, 0]] - y  # edge k -> k + 1
-    # At corner k: cross(edge k - 1, edge k).
+    _, _, ex, ey = _edge_vectors(p, t)
+    return _corner_cross(ex, ey)
+
+
+def _edge_vectors(p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Corner coordinates ``x``, ``y`` and edge vectors ``ex``, ``ey`` (edge k from
+    corner k to k + 1), each (4, M)."""
+    x, y = p[0][t], p[1][t]
+    return x, y, x[[1, 2, 3, 0]] - x, y[[1, 2, 3, 0]] - y
+
+
+def _corner_cross(ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
+    """(4, M): at corner k, cross(edge k - 1, edge k)."""
     return ex[[3, 0, 1, 2]] * ey - ex * ey[[3, 0, 1, 2]]
 
 
@@ -183,12 +193,11 @@ def check_resolution(topo: QuadTopology) -> None:
         Naming the cells thinner than ``2^-44`` times the magnitude of their
         coordinates, and the thinnest one's thickness.
     """
-    x, y = topo.p[0][topo.t], topo.p[1][topo.t]  # (4, M)
-    ex, ey = np.roll(x, -1, axis=0) - x, np.roll(y, -1, axis=0) - y  # edge k -> k + 1
+    x, y, ex, ey = _edge_vectors(topo.p, topo.t)
     longest = np.sqrt((ex * ex + ey * ey).max(axis=0))
     # The smallest corner cross product over the longest edge: a lower bound of the
     # cell's height (its corner triangles' heights).
-    cross = np.abs(np.roll(ex, 1, axis=0) * ey - ex * np.roll(ey, 1, axis=0)).min(axis=0)
+    cross = np.abs(_corner_cross(ex, ey)).min(axis=0)
     thickness = cross / longest
     magnitude = np.maximum(np.abs(x).max(axis=0), np.abs(y).max(axis=0))
     thin = thickness < _MIN_RELATIVE_THICKNESS * magnitude
