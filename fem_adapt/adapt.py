@@ -1195,14 +1195,20 @@ def _options_json(options: AdaptOptions, problem) -> str:
     fields = asdict(options)
     if fields["gap"] == 0:
         del fields["gap"]  # as the states written before the option was there say it
-    return json.dumps(
-        {
-            "options": fields,
-            "problem": type(problem).__name__,
-            "element": getattr(problem, "element", None),
-        },
-        sort_keys=True,
-    )
+    doc = {
+        "options": fields,
+        "problem": type(problem).__name__,
+        "element": getattr(problem, "element", None),
+    }
+    # Another linear solver gives other round-off, so other marks where
+    # indicators tie; the default is left out, as in the states written before.
+    linear_solver = getattr(problem, "linear_solver", _DEFAULT_LINEAR_SOLVER)
+    if linear_solver != _DEFAULT_LINEAR_SOLVER:
+        doc["linear_solver"] = linear_solver
+    return json.dumps(doc, sort_keys=True)
+
+
+_DEFAULT_LINEAR_SOLVER = "direct"
 
 
 def _option_differences(saved: str, wanted: str) -> str:
@@ -1215,7 +1221,8 @@ def _option_differences(saved: str, wanted: str) -> str:
     def flat(doc: dict) -> dict:
         # An option a state does not name has its default (it was written without it).
         options = {**asdict(AdaptOptions()), **doc.get("options", {})}
-        return {**options, **{k: v for k, v in doc.items() if k != "options"}}
+        rest = {"linear_solver": _DEFAULT_LINEAR_SOLVER, **doc}
+        return {**options, **{k: v for k, v in rest.items() if k != "options"}}
 
     flat_a, flat_b = flat(a), flat(b)
     keys = sorted(set(flat_a) | set(flat_b))

@@ -18,7 +18,8 @@ Usage::
                                  [--estimator {residual,kelly,zz}] [--isotropic]
                                  [--ratio R] [-c C] [--y-faces {square,all}]
                                  [--stable | --simple] [--gap G] [--resume] [--no-meshes]
-                                 [--mesh-format {vtu,xdmf}] [-v | --quiet]
+                                 [--mesh-format {vtu,xdmf}]
+                                 [--linear-solver {direct,pardiso,cg}] [-v | --quiet]
     fem-adapt --version
 
 ``run`` runs the adaptive loop (:func:`fem_adapt.adapt.adapt`) on a case of the
@@ -54,6 +55,7 @@ moved into place only after everything succeeded.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -359,6 +361,16 @@ def _add_run(sub, common) -> None:
     run.add_argument("case", metavar="CASE", help="case name, e.g. lshape")
     run.add_argument("--out", required=True, metavar="DIR", help="output directory")
     run.add_argument("--element", choices=("Q1", "Q2"), default="Q1", help="default: Q1")
+    from solvers.base import LINEAR_SOLVERS
+
+    run.add_argument(
+        "--linear-solver",
+        choices=LINEAR_SOLVERS,
+        default="direct",
+        help="direct: SuperLU (default); pardiso: Intel MKL PARDISO on every core, about "
+        "2.4 times faster from 5e5 DOFs (pip install 'fem-adapt[pardiso]'); cg: "
+        "Jacobi-preconditioned conjugate gradients. Part of the options a --resume must match",
+    )
     run.add_argument(
         "--uniform", action="store_true", help="refine every element 1-to-4 every round"
     )
@@ -922,8 +934,9 @@ def _available_cases() -> list[str]:
     )
 
 
-def load_case(name: str, element: str = "Q1"):
-    """The :class:`~fem_adapt.adapt.Case` ``cases.<name>.make_case(element)``."""
+def load_case(name: str, element: str = "Q1", linear_solver: str | None = None):
+    """The :class:`~fem_adapt.adapt.Case` ``cases.<name>.make_case(element)``,
+    its problem's ``linear_solver`` replaced when one is given."""
     import importlib
 
     available = _available_cases()
@@ -935,7 +948,17 @@ def load_case(name: str, element: str = "Q1"):
     make_case = getattr(module, "make_case", None)
     if make_case is None:
         raise InvalidProblemError(f"cases.{name} has no make_case(element) function")
-    return make_case(element)
+    case = make_case(element)
+    if linear_solver is None or getattr(case.problem, "linear_solver", None) == linear_solver:
+        return case
+    if not hasattr(case.problem, "linear_solver"):
+        raise InvalidProblemError(
+            f"cases.{name}'s problem ({type(case.problem).__name__}) has no linear_solver "
+            f"option, so --linear-solver {linear_solver} cannot apply to it"
+        )
+    # The problems are frozen dataclasses: replace() runs their own checks again.
+    problem = dataclasses.replace(case.problem, linear_solver=linear_solver)
+    return dataclasses.replace(case, problem=problem)
 
 
 def _rate_text(rate: float, form: str) -> str:
@@ -986,7 +1009,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         )
     if not args.out.strip():
         raise _UsageError("--out needs a directory name, got an empty one")
-    case = load_case(args.case, args.element)
+    case = load_case(args.case, args.element, args.linear_solver)
     out = Path(args.out)
     # The outermost directory this run creates (out, or a missing parent of it).
     created = None if out.exists() else out

@@ -14,6 +14,7 @@ a scalar gradient is ``(2, n, q)``, a vector gradient ``(2, 2, n, q)`` with
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Callable, Mapping
@@ -21,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from scipy.sparse import csr_matrix
+from scipy.sparse import csr_matrix, triu
 from scipy.sparse.linalg import splu
 from skfem import (
     CellBasis,
@@ -39,6 +40,7 @@ from fem_adapt.errors import FemAdaptError, InvalidProblemError
 
 __all__ = [
     "ELEMENTS",
+    "LINEAR_SOLVERS",
     "Coefficient",
     "FEProblem",
     "FESolution",
@@ -46,6 +48,7 @@ __all__ = [
     "boundary_facets",
     "element_coefficient",
     "element_degree",
+    "check_linear_solver",
     "lagrange_element",
     "linear_solve",
     "n_dofs",
@@ -55,6 +58,11 @@ log = logging.getLogger(__name__)
 
 ELEMENTS = ("Q1", "Q2")
 """Element names every problem accepts."""
+
+LINEAR_SOLVERS = ("direct", "pardiso", "cg")
+"""The ``linear_solver`` names every problem accepts (:func:`linear_solve`)."""
+
+_PARDISO_HINT = "pip install 'fem-adapt[pardiso]' (pypardiso, which brings Intel MKL)"
 
 Coefficient = float | Callable[[np.ndarray, np.ndarray], np.ndarray] | Mapping[str, float]
 """A piecewise constant coefficient: a number, ``f(x, y)`` evaluated at element
@@ -273,6 +281,62 @@ def evaluate_data(g, x: np.ndarray, shape: tuple[int, ...], name: str = "data") 
         ) from None
 
 
+def check_linear_solver(name: str) -> None:
+    """Refuse a ``linear_solver`` that is not one of :data:`LINEAR_SOLVERS`, or
+    ``"pardiso"`` without pypardiso installed (before any round is solved).
+
+    Raises
+    ------
+    InvalidProblemError
+    """
+    if name not in LINEAR_SOLVERS:
+        raise InvalidProblemError(
+            f"linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {name!r}"
+        )
+    if name == "pardiso":
+        _pypardiso()
+
+
+def _pypardiso():
+    try:
+        import pypardiso
+    except ImportError as e:
+        raise InvalidProblemError(
+            f"linear_solver 'pardiso' needs pypardiso, which is not installed ({e}): "
+            + _PARDISO_HINT
+        ) from None
+    return pypardiso
+
+
+@functools.cache
+def _pardiso_solver():
+    """One PARDISO handle for the process: making one looks for MKL's library
+    with ``ctypes.util.find_library``, which runs ``ldconfig`` (0.2 to 0.3 s,
+    more than the solve of a 3e4-DOF system)."""
+    return _pypardiso().PyPardisoSolver(mtype=2)
+
+
+def _pardiso_solve(a: csr_matrix, b: np.ndarray) -> np.ndarray:
+    """``a x = b`` by MKL PARDISO as a real symmetric positive definite matrix
+    (``mtype=2``, which reads the upper triangle), with PARDISO's own ordering."""
+    from pypardiso.pardiso_wrapper import PyPardisoError
+
+    solver = _pardiso_solver()
+    upper = triu(a, format="csr")
+    upper.sort_indices()
+    try:
+        return solver.solve(upper, np.asarray(b, dtype=np.float64))
+    # PyPardisoError -4: a zero pivot (not positive definite); ValueError: an empty row.
+    except (PyPardisoError, ValueError) as e:
+        raise SolveError(
+            f"PARDISO failed on a system of size {a.shape[0]} (symmetric positive "
+            f"definite mode): {e}"
+        ) from None
+    finally:
+        # Its factors (and internal state) go; the handle stays for the next system.
+        solver.free_memory(everything=True)
+
+
 def linear_solve(
     a: csr_matrix, b: np.ndarray, method: str = "direct", *, points: np.ndarray | None = None
 ) -> np.ndarray:
@@ -281,8 +345,13 @@ def linear_solve(
     ``direct`` is SuperLU in symmetric mode: minimum degree ordering of
     ``A^T + A`` and diagonal pivots. Without symmetric mode SuperLU pivots off
     the diagonal and destroys the ordering (30x slower on adapted meshes); the
-    default COLAMD ordering ignores the symmetry. ``cg`` is conjugate gradients
-    with a Jacobi preconditioner.
+    default COLAMD ordering ignores the symmetry. ``pardiso`` is Intel MKL's
+    PARDISO (through pypardiso, an optional dependency) in its symmetric
+    positive definite mode: a supernodal Cholesky with nested dissection, on
+    every core. On the adaptive L-shape's systems it took 4.6 s against
+    SuperLU's 10.8 s at 4.8e5 Q1 DOFs and 9.3 against 23.3 s at 7.1e5 Q2 DOFs
+    on two cores, and about as long at 6e4 (``bench/bench_linear.py``).
+    ``cg`` is conjugate gradients with a Jacobi preconditioner.
 
     ``points`` (2, N), the DOF locations, renumber the unknowns lexicographically
     before the factorization. Minimum degree breaks its many ties by index, and
@@ -294,7 +363,7 @@ def linear_solve(
     ----------
     a : (n, n) sparse matrix
     b : (n,) float array
-    method : {"direct", "cg"}
+    method : {"direct", "pardiso", "cg"}
     points : (2, n) float array, optional
         The unknowns' locations, for the renumbering (``direct`` only).
 
@@ -307,8 +376,9 @@ def linear_solve(
     SolveError
         A singular factorization, cg without convergence, or non-finite values.
     InvalidProblemError
-        An unknown ``method``.
+        An unknown ``method``, or ``pardiso`` without pypardiso.
     """
+    check_linear_solver(method)
     perm = None
     if points is not None and method == "direct":
         points = np.asarray(points)
@@ -328,7 +398,9 @@ def linear_solve(
                 f"the direct solver failed on a system of size {a.shape[0]}: {e}"
             ) from e
         x = lu.solve(np.asarray(b, dtype=np.float64))
-    elif method == "cg":
+    elif method == "pardiso":
+        x = _pardiso_solve(a, b)
+    else:  # cg
         from scipy.sparse import diags
         from scipy.sparse.linalg import cg
 
@@ -336,8 +408,7 @@ def linear_solve(
         x, info = cg(a, b, rtol=1e-12, maxiter=20 * a.shape[0], M=diags(1.0 / d))
         if info != 0:
             raise SolveError(f"cg did not converge ({info} iterations)")
-    else:
-        raise InvalidProblemError(f"linear solver must be 'direct' or 'cg', got {method!r}")
+
     x = np.asarray(x, dtype=np.float64)
     if perm is not None:
         out = np.empty_like(x)

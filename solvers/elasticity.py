@@ -26,6 +26,7 @@ from .base import (
     Timer,
     add_facet_loads,
     boundary_facets,
+    check_linear_solver,
     element_coefficient,
     evaluate_data,
     lagrange_element,
@@ -102,7 +103,8 @@ class Elasticity:
         ``sigma n = t(x, y)`` on each named boundary.
     exact, exact_grad : callable, optional
         Exact displacement ``(2, ...)`` and gradient ``(2, 2, ...)``.
-    linear_solver : {"direct", "cg"}
+    linear_solver : {"direct", "pardiso", "cg"}
+        See :func:`~solvers.base.linear_solve`; ``pardiso`` needs pypardiso.
     """
 
     element: str = "Q1"
@@ -118,6 +120,7 @@ class Elasticity:
 
     def __post_init__(self):
         lagrange_element(self.element)
+        check_linear_solver(self.linear_solver)
         if not -1.0 < self.nu < 0.5:
             raise InvalidProblemError(f"nu must lie in (-1, 0.5), got {self.nu}")
         lame(1.0, self.nu, self.plane)

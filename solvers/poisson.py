@@ -24,6 +24,7 @@ from .base import (
     Timer,
     add_facet_loads,
     boundary_facets,
+    check_linear_solver,
     element_coefficient,
     evaluate_data,
     lagrange_element,
@@ -68,7 +69,8 @@ class Poisson:
         Exact solution ``u(x, y)`` and its gradient ``(2, ...)``; with
         ``exact_grad`` :meth:`error` returns the energy error
         ``sqrt(int kappa |grad(u - u_h)|^2)``.
-    linear_solver : {"direct", "cg"}
+    linear_solver : {"direct", "pardiso", "cg"}
+        See :func:`~solvers.base.linear_solve`; ``pardiso`` needs pypardiso.
     """
 
     element: str = "Q1"
@@ -83,6 +85,7 @@ class Poisson:
 
     def __post_init__(self):
         lagrange_element(self.element)  # validates the name
+        check_linear_solver(self.linear_solver)
 
     # -- the FEProblem protocol ---------------------------------------------
 

@@ -519,6 +519,60 @@ def test_cli_run(tmp_path, capsys):
     assert capsys.readouterr().out == ""
 
 
+def test_cli_run_linear_solver_reaches_the_problem_and_the_resume_check(
+    tmp_path, capsys, monkeypatch
+):
+    """--linear-solver replaces the case problem's solver (every solve uses it), and
+    a resume with another one is refused, naming both; the default is left out
+    of the saved options, so states written before the option resume as before."""
+    import solvers.base
+    import solvers.poisson
+
+    used = []
+    real = solvers.base.linear_solve
+
+    def spy(a, b, method="direct", **kw):
+        used.append(method)
+        return real(a, b, "direct" if method == "pardiso" else method, **kw)
+
+    monkeypatch.setattr(solvers.base, "linear_solve", spy)
+    # Whether pypardiso is installed does not matter to this test.
+    monkeypatch.setattr(solvers.poisson, "check_linear_solver", lambda name: None)
+    out = tmp_path / "o"
+
+    def run(rounds, *more):
+        return main(["run", "lshape", "--out", str(out), "--rounds", str(rounds), *more])
+
+    assert run(2, "--quiet", "--linear-solver", "pardiso") == 0
+    assert used == ["pardiso", "pardiso"]
+    assert run(3, "--resume", "--quiet") == 2
+    assert "linear_solver: saved 'pardiso', this run 'direct'" in capsys.readouterr().err
+    assert run(3, "--resume", "--quiet", "--linear-solver", "pardiso") == 0
+    assert len(used) > 2 and set(used) == {"pardiso"}
+    plain = tmp_path / "plain"
+    assert main(["run", "lshape", "--out", str(plain), "--rounds", "2", "--quiet"]) == 0
+    saved = np.load(plain / "state" / "round_001.npz")
+    assert "linear_solver" not in str(saved["options"])
+
+
+def test_load_case_refuses_a_linear_solver_the_problem_cannot_take(monkeypatch):
+    from fem_adapt.adapt import Case
+    from fem_adapt.cli import load_case
+
+    @dataclass(frozen=True)
+    class Plain:
+        element: str = "Q1"
+
+    import cases.lshape
+
+    monkeypatch.setattr(
+        cases.lshape, "make_case", lambda element: Case("lshape", Plain(), grid(2, 2))
+    )
+    assert isinstance(load_case("lshape", "Q1").problem, Plain)
+    with pytest.raises(InvalidProblemError, match=r"\(Plain\) has no linear_solver option"):
+        load_case("lshape", "Q1", "cg")
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -543,6 +597,7 @@ def test_cli_run(tmp_path, capsys):
         ),
         (["run", "lshape", "--out", "X", "--y-faces", "all"], "applies to --simple"),
         (["run", "lshape", "--out", "X", "--stable", "--simple"], "not allowed with"),
+        (["run", "lshape", "--out", "X", "--linear-solver", "lu"], "invalid choice: 'lu'"),
     ],
 )
 def test_cli_run_errors(tmp_path, capsys, args, message):

@@ -90,3 +90,17 @@ def test_bench_refine_pieces():
     assert bench.optimality_note([row]) == "Every T-join result is certified optimal."
     rounded = dict(row, case="rounded", optimal=False)
     assert "not certified optimal: rounded (144 quads)" in bench.optimality_note([row, rounded])
+
+
+def test_bench_linear_pieces(monkeypatch, capsys):
+    pytest.importorskip("pypardiso")
+    bench = _load("bench_linear")
+    monkeypatch.setattr(bench, "MIN_DOFS", 300)
+    systems = bench.collect_systems("Q1", 3000)
+    rounds = [k for k, _, _ in systems]
+    assert len(rounds) >= 2 and rounds == sorted(set(rounds))
+    assert all(a.shape[0] >= 300 and elements > 0 for _, elements, (a, _, _) in systems)
+    rows = bench.measure(systems[-2:], repeats=1)
+    # Both solvers solve the same system; the table has a row per round.
+    assert all(r["difference"] < 1e-10 and r["superlu"] > 0 < r["pardiso"] for r in rows)
+    assert len(bench.table("t", rows)) == 4 + len(rows) + 1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from skfem import CellBasis, MeshQuad1
@@ -274,3 +276,55 @@ def test_poisson_error_is_the_energy_norm():
         )
         errors.append(problem.error(problem.solve(mesh)))
     np.testing.assert_allclose(errors[1], 2.0 * errors[0], rtol=1e-10)
+
+
+# ---------------------------------------------------------------------------
+# Linear solvers
+# ---------------------------------------------------------------------------
+
+
+def test_unknown_linear_solver_is_refused_when_the_problem_is_made():
+    for make in (Poisson, lambda **kw: Elasticity(supports={"left": "fixed"}, **kw)):
+        with pytest.raises(InvalidProblemError, match="one of direct, pardiso, cg, got 'lu'"):
+            make(linear_solver="lu")
+    with pytest.raises(InvalidProblemError, match="got 'lu'"):
+        linear_solve(np.eye(2), np.ones(2), "lu")
+
+
+def test_pardiso_without_pypardiso_says_how_to_get_it(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pypardiso", None)  # import raises ImportError
+    with pytest.raises(InvalidProblemError, match=r"needs pypardiso.*fem-adapt\[pardiso\]"):
+        Poisson(linear_solver="pardiso")
+
+
+@pytest.mark.parametrize("element", ["Q1", "Q2"])
+def test_pardiso_solves_as_superlu_does(y_mesh, element):
+    """Poisson and plane elasticity (with body force) on a mesh with y-configurations:
+    PARDISO's solution equals SuperLU's to round-off, and twice in a row bit for bit."""
+    pytest.importorskip("pypardiso")
+    problems = (
+        Poisson(element=element, source=lambda x, y: 1.0 + x * y),
+        Elasticity(
+            element=element, supports={"left": "fixed"}, body_force=lambda x, y: (0.0 * x, -1.0 + y)
+        ),
+    )
+    for problem in problems:
+        reference = problem.solve(y_mesh).u
+        fast = replace(problem, linear_solver="pardiso")
+        u = fast.solve(y_mesh).u
+        assert np.abs(reference).max() > 1e-3  # a solution worth comparing
+        np.testing.assert_allclose(u, reference, rtol=0, atol=1e-10 * np.abs(reference).max())
+        assert np.array_equal(u, fast.solve(y_mesh).u)
+
+
+def test_pardiso_refuses_a_matrix_that_is_not_positive_definite():
+    pytest.importorskip("pypardiso")
+    from scipy.sparse import csr_matrix
+
+    indefinite = csr_matrix(np.array([[1.0, 2.0], [2.0, 1.0]]))
+    with pytest.raises(SolveError, match="PARDISO failed on a system of size 2 .*-4"):
+        linear_solve(indefinite, np.ones(2), "pardiso")
+    with pytest.raises(SolveError, match="PARDISO failed on a system of size 3 .*empty row"):
+        linear_solve(csr_matrix(np.zeros((3, 3))), np.ones(3), "pardiso")
