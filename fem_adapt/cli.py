@@ -367,8 +367,8 @@ def _add_run(sub, common) -> None:
         "--linear-solver",
         choices=LINEAR_SOLVERS,
         default="direct",
-        help="direct: SuperLU (default); pardiso: Intel MKL PARDISO on every core, about "
-        "2.4 times faster from 5e5 DOFs (pip install 'fem-adapt[pardiso]'); cg: "
+        help="direct: SuperLU (default); pardiso: Intel MKL PARDISO on every core, 2 to 4 "
+        "times faster from 5e5 DOFs on two cores (pip install 'fem-adapt[pardiso]'); cg: "
         "Jacobi-preconditioned conjugate gradients. Part of the options a --resume must match",
     )
     run.add_argument(

@@ -348,9 +348,10 @@ def linear_solve(
     default COLAMD ordering ignores the symmetry. ``pardiso`` is Intel MKL's
     PARDISO (through pypardiso, an optional dependency) in its symmetric
     positive definite mode: a supernodal Cholesky with nested dissection, on
-    every core. On the adaptive L-shape's systems it took 4.6 s against
-    SuperLU's 10.8 s at 4.8e5 Q1 DOFs and 9.3 against 23.3 s at 7.1e5 Q2 DOFs
-    on two cores, and about as long at 6e4 (``bench/bench_linear.py``).
+    every core. On the adaptive L-shape's systems, on two cores, it took 3.6 s
+    against SuperLU's 9.6 s at 4.8e5 Q1 DOFs, 6.6 against 26.9 s at 7.9e5, and
+    9.1 against 17.3 s at 8e5 Q2 DOFs; 1.0 to 1.5 times less below 1e5 DOFs
+    (``bench/RESULTS_linear.md``).
     ``cg`` is conjugate gradients with a Jacobi preconditioner.
 
     ``points`` (2, N), the DOF locations, renumber the unknowns lexicographically

@@ -98,7 +98,8 @@ def make_case(element: str = "Q1", *, n: int = 2, linear_solver: str = "direct")
     element : {"Q1", "Q2"}
     n : int
         The initial mesh's refinement level (:func:`lshape_mesh`).
-    linear_solver : {"direct", "cg"}
+    linear_solver : {"direct", "pardiso", "cg"}
+        See :func:`solvers.base.linear_solve`.
 
     Returns
     -------
