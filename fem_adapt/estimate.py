@@ -327,10 +327,13 @@ def _sq(a: np.ndarray) -> np.ndarray:
     return a**2 if a.ndim == 2 else np.sum(a**2, axis=tuple(range(a.ndim - 2)))
 
 
-def _edge_lengths(mesh) -> np.ndarray:
-    """Lengths of the four local edges of every cell, ``(4, M)``."""
-    x = mesh.p[:, mesh.t]
-    return np.linalg.norm(np.roll(x, -1, axis=1) - x, axis=0)
+def _edge_lengths(mesh, corners: np.ndarray | None = None) -> np.ndarray:
+    """Lengths of the four local edges of every cell, ``(4, M)`` (``corners``:
+    ``mesh.p[:, mesh.t]``, if the caller has it)."""
+    x = mesh.p[:, mesh.t] if corners is None else corners
+    d = x[:, [1, 2, 3, 0]] - x
+    # The sum of squares as np.linalg.norm(axis=0) adds them, without its copies.
+    return np.sqrt(d[0] * d[0] + d[1] * d[1])
 
 
 _REF_CORNERS = np.array([[0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
@@ -346,6 +349,7 @@ class _EdgeTrace:
 
     grad: np.ndarray  # (2, n, q) or (2, 2, n, q)
     tind: np.ndarray  # (n,) cells
+    first: np.ndarray  # (n,) each edge's first vertex (the side-0 cell's)
     normal: np.ndarray  # (2, n) unit normal, outward of the side-0 cell
     dx: np.ndarray  # (n, q) length weights
     start: np.ndarray  # (2, n) each edge's first point (the side-0 cell's vertex)
@@ -421,7 +425,37 @@ def _edge_trace(
     cells = f0 if side == 0 else mesh.f2t[1, facets]
     k = k0 if side == 0 else local[1, facets].astype(np.intp)
     s, w = _gauss(order)
-    forward = t[k, cells] == start
+    grad, det = _side_gradient(basis, u, cells, k, start, s)
+    d = p[:, end] - p[:, start]
+    length = np.linalg.norm(d, axis=0)
+    # Outward normal of the side-0 cell: (dy, -dx) for counter-clockwise cells. The
+    # mesh is consistently oriented, so either side's Jacobian sign tells which.
+    orient = np.sign(det[:, 0])
+    normal = np.stack([d[1], -d[0]]) / length * orient
+    return _EdgeTrace(
+        grad=grad,
+        tind=cells,
+        first=start,
+        normal=normal,
+        dx=length[:, None] * w[None, :],
+        start=p[:, start],
+        step=d,
+        s=s,
+    )
+
+
+def _side_gradient(
+    basis, u: np.ndarray, cells: np.ndarray, k: np.ndarray, first: np.ndarray, s: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The physical gradient of ``u`` at the points ``s`` along local edge ``k`` of
+    each of ``cells``, counted from the edge's vertex ``first``: ``(2, n, q)`` (or
+    ``(2, 2, n, q)``), and the cell map's Jacobian determinant there ``(n, q)``.
+
+    The other side of an edge needs only this: the edge's own geometry (normal,
+    length, points) is the side-0 trace's (0.3 s of a 4.8e5-quad estimate).
+    """
+    p, t = basis.mesh.p, basis.mesh.t
+    forward = t[k, cells] == first
     name = _scalar_name(basis.elem)
     # A trace point sits at fraction s (or 1 - s, when the cell runs the edge the
     # other way) along one of four local edges: eight point sets in all, so the
@@ -449,30 +483,18 @@ def _edge_trace(
         for c, uc in enumerate(comps):
             g_ref[c][:, lo:hi] = _contract(uc[None, :, lo:hi], dphi_tab[g])[0]
     det = jac[0, 0] * jac[1, 1] - jac[0, 1] * jac[1, 0]
-    inv = (
-        np.stack([np.stack([jac[1, 1], -jac[0, 1]]), np.stack([-jac[1, 0], jac[0, 0]])]) / det
-    )  # inv[a, i] = d xi_a / d x_i
+    # inv[a][i] = d xi_a / d x_i, entry by entry (a stacked (2, 2, n, q) inverse
+    # cost 0.5 of the two traces' 2.7 s at 4.8e5 quads in copies alone).
+    inv = [[jac[1, 1] / det, -jac[0, 1] / det], [-jac[1, 0] / det, jac[0, 0] / det]]
     # Physical gradient: J^-T grad_ref.
-    grads = [inv[0] * g_ref[c][0] + inv[1] * g_ref[c][1] for c in range(len(comps))]
+    grads = [
+        np.stack([inv[0][i] * g_ref[c][0] + inv[1][i] * g_ref[c][1] for i in range(2)])
+        for c in range(len(comps))
+    ]
     back = np.empty(n, dtype=np.intp)
     back[order] = np.arange(n)
     grad = (np.stack(grads) if vector else grads[0])[..., back, :]
-    det = det[back]
-    d = p[:, end] - p[:, start]
-    length = np.linalg.norm(d, axis=0)
-    # Outward normal of the side-0 cell: (dy, -dx) for counter-clockwise cells. The
-    # mesh is consistently oriented, so either side's Jacobian sign tells which.
-    orient = np.sign(det[:, 0])
-    normal = np.stack([d[1], -d[0]]) / length * orient
-    return _EdgeTrace(
-        grad=grad,
-        tind=cells,
-        normal=normal,
-        dx=length[:, None] * w[None, :],
-        start=p[:, start],
-        step=d,
-        s=s,
-    )
+    return grad, det[back]
 
 
 def _edge_order(basis) -> int:
@@ -535,11 +557,16 @@ def _facet_integrals(solution) -> tuple[np.ndarray, np.ndarray]:
     neumann = np.zeros(mesh.facets.shape[1], dtype=bool)
     interior = np.flatnonzero(mesh.f2t[1] >= 0)
     if len(interior):
-        sides = [_edge_trace(basis, u, interior, s, order, local) for s in (0, 1)]
-        fluxes = [problem.flux(mesh, tr.tind, tr.grad) for tr in sides]
-        normal = np.broadcast_to(sides[0].normal[:, :, None], sides[0].shape)
-        jump = _normal_component(fluxes[0] - fluxes[1], normal)
-        values[interior] = np.sum(_sq(jump) * sides[0].dx, axis=1)
+        trace = _edge_trace(basis, u, interior, 0, order, local)
+        other = mesh.f2t[1, interior]
+        grad_other, _ = _side_gradient(
+            basis, u, other, local[1, interior].astype(np.intp), trace.first, trace.s
+        )
+        flux = problem.flux(mesh, trace.tind, trace.grad)
+        jump_flux = flux - problem.flux(mesh, other, grad_other)
+        normal = np.broadcast_to(trace.normal[:, :, None], trace.shape)
+        jump = _normal_component(jump_flux, normal)
+        values[interior] = np.sum(_sq(jump) * trace.dx, axis=1)
     for facets, g, mask in _flux_boundary(problem, mesh):
         facets = np.asarray(facets, dtype=np.int64)
         if len(facets) == 0:
@@ -567,38 +594,39 @@ def _edge_weight(mesh, weight: np.ndarray) -> np.ndarray:
 
 def _cell_sizes(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Edge lengths ``(4, M)``, areas ``(M,)`` and mean widths along both directions ``(2, M)``."""
-    lengths = _edge_lengths(mesh)
     x = mesh.p[:, mesh.t]
+    lengths = _edge_lengths(mesh, x)
     d1, d2 = x[:, 2] - x[:, 0], x[:, 3] - x[:, 1]
     area = 0.5 * np.abs(d1[0] * d2[1] - d1[1] * d2[0])
     widths = np.stack([0.5 * (lengths[0] + lengths[2]), 0.5 * (lengths[1] + lengths[3])])
     return lengths, area, widths
 
 
-def _jump_terms(solution, degree: int) -> np.ndarray:
+def _jump_terms(solution, degree: int, sizes: tuple | None = None) -> np.ndarray:
     """``c_E |K| / |E| / p ||jump||_E^2`` gathered per cell and direction, ``(2, M)``.
 
     ``|K| / |E|`` is the cell's thickness across edge ``E`` (``h`` on a square):
     the anisotropic scaling of Kunert's estimator, which keeps the long sides of
-    flat cells from being overweighted the way ``h_E`` would.
+    flat cells from being overweighted the way ``h_E`` would. ``sizes``:
+    :func:`_cell_sizes` of the mesh, from a caller that needs them too.
     """
     mesh = solution.basis.mesh
     values, neumann = _facet_integrals(solution)
     values = values / _edge_weight(mesh, energy_weight(solution))
-    lengths, area, _ = _cell_sizes(mesh)
+    lengths, area, _ = _cell_sizes(mesh) if sizes is None else sizes
     factor = np.where(neumann, 1.0, 0.5)[mesh.t2f]  # interior edges are shared by two
     w = factor * values[mesh.t2f] * area / lengths / degree  # (4, M)
     # Jumps across local edges 1 and 3 measure variation along direction 0.
     return np.stack([w[1] + w[3], w[0] + w[2]])
 
 
-def _residual_terms(solution, degree: int) -> np.ndarray:
+def _residual_terms(solution, degree: int, sizes: tuple | None = None) -> np.ndarray:
     """``h_min^2 / (p^2 w_K) ||f + div flux||_K^2`` per cell, ``(M,)``.
 
     ``h_min`` (the cell's thickness, its area over its larger mean width) is
     again the anisotropic scaling: the residual of a flat cell is bounded by its
     thickness, not its length, and a sheared cell is thin though both its
-    widths are long.
+    widths are long. ``sizes`` as for :func:`_jump_terms`.
     """
     problem = _problem(solution)
     basis, u = solution.basis, solution.u
@@ -608,7 +636,7 @@ def _residual_terms(solution, degree: int) -> np.ndarray:
     x = np.asarray(basis.global_coordinates())
     r = problem.residual(mesh, tind, x, grad, hess)
     r2 = np.sum(_sq(np.asarray(r)) * basis.dx, axis=1)
-    _, area, widths = _cell_sizes(mesh)
+    _, area, widths = _cell_sizes(mesh) if sizes is None else sizes
     thickness = area / widths.max(axis=0)
     return thickness**2 / degree**2 * r2 / energy_weight(solution)
 
@@ -694,8 +722,10 @@ def residual_estimator(solution: FESolution) -> Indicators:
     """
     _check_solution(solution)
     p = _degree(solution.basis)
-    jumps = _jump_terms(solution, p)
-    return _indicators(jumps + _split_like(_residual_terms(solution, p), jumps), "residual")
+    sizes = _cell_sizes(solution.basis.mesh)
+    jumps = _jump_terms(solution, p, sizes)
+    residual = _residual_terms(solution, p, sizes)
+    return _indicators(jumps + _split_like(residual, jumps), "residual")
 
 
 def kelly_estimator(solution: FESolution) -> Indicators:
