@@ -951,10 +951,11 @@ def load_case(name: str, element: str = "Q1", linear_solver: str | None = None):
     case = make_case(element)
     if linear_solver is None or getattr(case.problem, "linear_solver", None) == linear_solver:
         return case
-    if not hasattr(case.problem, "linear_solver"):
+    if not hasattr(case.problem, "linear_solver") or not dataclasses.is_dataclass(case.problem):
         raise InvalidProblemError(
             f"cases.{name}'s problem ({type(case.problem).__name__}) has no linear_solver "
-            f"option, so --linear-solver {linear_solver} cannot apply to it"
+            f"field to replace (a dataclass field), so --linear-solver {linear_solver} "
+            "cannot apply to it"
         )
     # The problems are frozen dataclasses: replace() runs their own checks again.
     problem = dataclasses.replace(case.problem, linear_solver=linear_solver)

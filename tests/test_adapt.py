@@ -569,8 +569,18 @@ def test_load_case_refuses_a_linear_solver_the_problem_cannot_take(monkeypatch):
         cases.lshape, "make_case", lambda element: Case("lshape", Plain(), grid(2, 2))
     )
     assert isinstance(load_case("lshape", "Q1").problem, Plain)
-    with pytest.raises(InvalidProblemError, match=r"\(Plain\) has no linear_solver option"):
+    with pytest.raises(InvalidProblemError, match=r"\(Plain\) has no linear_solver field"):
         load_case("lshape", "Q1", "cg")
+
+    class NotADataclass:  # an attribute, but no way to make a copy with another value
+        linear_solver = "direct"
+
+    monkeypatch.setattr(
+        cases.lshape, "make_case", lambda element: Case("lshape", NotADataclass(), grid(2, 2))
+    )
+    with pytest.raises(InvalidProblemError, match="NotADataclass"):
+        load_case("lshape", "Q1", "cg")
+    assert load_case("lshape", "Q1", "direct").problem.linear_solver == "direct"
 
 
 @pytest.mark.parametrize(
