@@ -6,6 +6,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from skfem import CellBasis, MeshQuad1
 
 from fem_adapt import InvalidProblemError, apply_refinement, formulate, solve
@@ -328,3 +330,32 @@ def test_pardiso_refuses_a_matrix_that_is_not_positive_definite():
         linear_solve(indefinite, np.ones(2), "pardiso")
     with pytest.raises(SolveError, match="PARDISO failed on a system of size 3 .*empty row"):
         linear_solve(csr_matrix(np.zeros((3, 3))), np.ones(3), "pardiso")
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    nx=st.integers(2, 9),
+    ny=st.integers(2, 9),
+    amount=st.floats(0.0, 0.2),
+    seed=st.integers(0, 10_000),
+    element=st.sampled_from(["Q1", "Q2"]),
+    contrast=st.floats(1e-3, 1e3),
+)
+def test_pardiso_and_superlu_agree_on_random_meshes(nx, ny, amount, seed, element, contrast):
+    """Jittered meshes, a coefficient jumping by ``contrast`` across x = 0.5 and a
+    source: PARDISO's and SuperLU's solutions agree to round-off of the system's
+    conditioning (both are direct)."""
+    pytest.importorskip("pypardiso")
+    mesh = with_sides(jittered_grid(nx, ny, amount=amount, seed=seed))
+    problem = Poisson(
+        element=element,
+        kappa=lambda x, y: np.where(x < 0.5, 1.0, contrast),
+        source=lambda x, y: np.cos(3.0 * x) + y,
+        dirichlet_on=("left", "bottom"),
+    )
+    reference = problem.solve(mesh).u
+    u = replace(problem, linear_solver="pardiso").solve(mesh).u
+    scale = np.abs(reference).max()
+    assert scale > 0
+    tolerance = 1e-9 * scale * max(contrast, 1 / contrast)
+    np.testing.assert_allclose(u, reference, rtol=0, atol=tolerance)
