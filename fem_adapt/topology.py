@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -236,7 +237,9 @@ class QuadTopology:
     orientation : int
         +1 when cells are counter-clockwise, -1 when clockwise.
     strips : (E,) int array
-        Strip (chord) id of each edge: edges joined through opposite sides of faces.
+        Strip (chord) id of each edge: edges joined through opposite sides of
+        faces. Computed on first use (only the naive baseline and tests read
+        it; it was 0.2 to 0.3 s of a 1.3e6-quad topology's build).
     n_strips : int
     """
 
@@ -248,8 +251,17 @@ class QuadTopology:
     edge_local: np.ndarray
     boundary: np.ndarray
     orientation: int
-    strips: np.ndarray
-    n_strips: int
+
+    @cached_property
+    def strips(self) -> np.ndarray:
+        _, strips = _strips(self.face_edges, self.n_edges)
+        _frozen(strips)
+        return strips
+
+    @cached_property
+    def n_strips(self) -> int:
+        # connected_components numbers the strips 0 .. n - 1, each holding an edge.
+        return int(self.strips.max(initial=-1)) + 1
 
     @property
     def n_faces(self) -> int:
@@ -425,7 +437,6 @@ def quad_topology(
             f"{counts[bad[0]]} cells {faces.tolist()}, expected at most 2 "
             f"({len(bad)} such edges in all)"
         )
-    n_edges = len(starts)
     uniq = sorted_keys[starts]
     edges = np.vstack([uniq // n, uniq % n])
     edge_of_sorted = np.cumsum(np.concatenate([[False], sorted_keys[1:] != sorted_keys[:-1]]))
@@ -455,8 +466,7 @@ def quad_topology(
         )
     cross = corner_cross_products(p, t[:, :1])
     orientation = 1 if cross[0, 0] > 0 else -1
-    n_strips, strips = _strips(face_edges, n_edges)
-    arrays = (p, t, edges, face_edges, edge_faces, edge_local, boundary, strips)
+    arrays = (p, t, edges, face_edges, edge_faces, edge_local, boundary)
     _frozen(*arrays)
     topo = QuadTopology(
         p=p,
@@ -467,8 +477,6 @@ def quad_topology(
         edge_local=edge_local,
         boundary=boundary,
         orientation=orientation,
-        strips=strips,
-        n_strips=int(n_strips),
     )
     if keep:
         _remember(*given, topo, check)

@@ -10,7 +10,7 @@ from skfem import CellBasis, ElementQuad2, MeshQuad1, MeshTri
 from skfem.assembly import Dofs
 
 from fem_adapt import InvalidMeshError, apply_refinement, formulate, quad_topology, solve
-from fem_adapt.meshes import jittered_grid
+from fem_adapt.meshes import grid, jittered_grid
 from fem_adapt.stable import refine_stable
 from fem_adapt.topology import share_facets
 
@@ -99,3 +99,19 @@ def test_a_basis_on_a_shared_mesh_solves_the_same():
     shared, own = _copy(mesh), _copy(mesh)
     assert share_facets(shared)
     np.testing.assert_array_equal(run(shared), run(own))
+
+
+@pytest.mark.parametrize("nx, ny", [(1, 1), (3, 5), (7, 2)])
+def test_strips_are_the_chords_of_the_grid_and_computed_on_demand(nx, ny):
+    """Opposite edges of every face share a strip; a structured nx x ny grid has
+    nx + ny strips (its rows and columns of edges); the ids are computed on first
+    use, read-only, and the same on a second read."""
+    mesh = grid(nx, ny)
+    topo = quad_topology(mesh.p, mesh.t, keep=False)
+    assert "strips" not in vars(topo)  # not built with the topology
+    strips = topo.strips
+    fe = topo.face_edges
+    assert np.array_equal(strips[fe[0]], strips[fe[2]])
+    assert np.array_equal(strips[fe[1]], strips[fe[3]])
+    assert topo.n_strips == nx + ny == np.unique(strips).size
+    assert not strips.flags.writeable and topo.strips is strips

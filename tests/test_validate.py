@@ -586,13 +586,13 @@ def test_the_loop_builds_each_meshs_topology_once(monkeypatch):
     from fem_adapt.adapt import adapt
 
     built = []
-    strips = topology._strips
+    real = topology.QuadTopology
 
-    def counting(face_edges, n_edges):
-        built.append(face_edges.shape[1])
-        return strips(face_edges, n_edges)
+    def counting(**fields):  # quad_topology's one construction of a topology
+        built.append(fields["t"].shape[1])
+        return real(**fields)
 
-    monkeypatch.setattr(topology, "_strips", counting)
+    monkeypatch.setattr(topology, "QuadTopology", counting)
     case = make_case("Q1")
     result = adapt(case.problem, case.mesh, rounds=5)
     sizes = [r["elements"] for r in result.rows]
