@@ -1191,6 +1191,10 @@ def _json_value(v):
     return v
 
 
+#: The problems' own default (``solvers.base.linear_solve``), which states omit.
+_DEFAULT_LINEAR_SOLVER = "direct"
+
+
 def _options_json(options: AdaptOptions, problem) -> str:
     fields = asdict(options)
     if fields["gap"] == 0:
@@ -1206,9 +1210,6 @@ def _options_json(options: AdaptOptions, problem) -> str:
     if linear_solver != _DEFAULT_LINEAR_SOLVER:
         doc["linear_solver"] = linear_solver
     return json.dumps(doc, sort_keys=True)
-
-
-_DEFAULT_LINEAR_SOLVER = "direct"
 
 
 def _option_differences(saved: str, wanted: str) -> str:

@@ -66,6 +66,7 @@ import numpy as np
 from skfem import CellBasis, ElementQuad1, ElementQuad2, ElementVector
 
 from .errors import InvalidProblemError
+from .topology import _edge_vectors
 
 if TYPE_CHECKING:
     from solvers.base import FESolution
@@ -327,15 +328,6 @@ def _sq(a: np.ndarray) -> np.ndarray:
     return a**2 if a.ndim == 2 else np.sum(a**2, axis=tuple(range(a.ndim - 2)))
 
 
-def _edge_lengths(mesh, corners: np.ndarray | None = None) -> np.ndarray:
-    """Lengths of the four local edges of every cell, ``(4, M)`` (``corners``:
-    ``mesh.p[:, mesh.t]``, if the caller has it)."""
-    x = mesh.p[:, mesh.t] if corners is None else corners
-    d = x[:, [1, 2, 3, 0]] - x
-    # The sum of squares as np.linalg.norm(axis=0) adds them, without its copies.
-    return np.sqrt(d[0] * d[0] + d[1] * d[1])
-
-
 _REF_CORNERS = np.array([[0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
 
 
@@ -594,10 +586,9 @@ def _edge_weight(mesh, weight: np.ndarray) -> np.ndarray:
 
 def _cell_sizes(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Edge lengths ``(4, M)``, areas ``(M,)`` and mean widths along both directions ``(2, M)``."""
-    x = mesh.p[:, mesh.t]
-    lengths = _edge_lengths(mesh, x)
-    d1, d2 = x[:, 2] - x[:, 0], x[:, 3] - x[:, 1]
-    area = 0.5 * np.abs(d1[0] * d2[1] - d1[1] * d2[0])
+    x, y, ex, ey = _edge_vectors(mesh.p, mesh.t)
+    lengths = np.sqrt(ex * ex + ey * ey)
+    area = 0.5 * np.abs((x[2] - x[0]) * (y[3] - y[1]) - (y[2] - y[0]) * (x[3] - x[1]))
     widths = np.stack([0.5 * (lengths[0] + lengths[2]), 0.5 * (lengths[1] + lengths[3])])
     return lengths, area, widths
 

@@ -20,7 +20,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InvalidMeshError, _preview
-from .topology import QuadTopology, corner_cross_products, quad_topology
+from .topology import QuadTopology, _edge_vectors, corner_cross_products, quad_topology
 
 __all__ = ["MeshReport", "aspect_ratios", "mesh_report", "validate_refinement"]
 
@@ -139,8 +139,8 @@ def aspect_ratios(p: np.ndarray, t: np.ndarray) -> np.ndarray:
         raise InvalidMeshError(f"cell indices must be integers, got dtype {t.dtype}")
     if t.size and (t.min() < 0 or t.max() >= p.shape[1]):
         raise InvalidMeshError(f"cells reference points outside 0..{p.shape[1] - 1}")
-    x = p.astype(np.float64)[:, t]  # (2, 4, M)
-    side = np.linalg.norm(np.roll(x, -1, axis=1) - x, axis=0)  # side k from corner k
+    _, _, ex, ey = _edge_vectors(p.astype(np.float64), t)
+    side = np.sqrt(ex * ex + ey * ey)  # side k from corner k
     a = side[0] + side[2]
     b = side[1] + side[3]
     return np.maximum(a, b) / np.minimum(a, b)

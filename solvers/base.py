@@ -322,8 +322,7 @@ def _pardiso_solve(a: csr_matrix, b: np.ndarray) -> np.ndarray:
     from pypardiso.pardiso_wrapper import PyPardisoError
 
     solver = _pardiso_solver()
-    upper = triu(a, format="csr")
-    upper.sort_indices()
+    upper = triu(a, format="csr")  # (pypardiso sorts its indices if need be)
     try:
         return solver.solve(upper, np.asarray(b, dtype=np.float64))
     # PyPardisoError -4: a zero pivot (not positive definite); ValueError: an empty row.
